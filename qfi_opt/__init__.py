@@ -1,0 +1,41 @@
+"""qfi_opt: quasi full information feedback control of linear systems.
+
+Design, certify and simulate the disturbance-observer-based law of the paper "Quasi full
+information feedback control law of linear systems".
+
+Notation (the paper's):
+
+=========  ===========================================================================
+symbol     meaning
+=========  ===========================================================================
+x, u, w    state (n), control input (m), disturbance (nw)
+A, B, Bw   plant x' = A x + B u + Bw w, eq. (1)
+p, w_hat   observer p' = -L Bw (p + L x) - L (A x + B u), w_hat = p + L x, eq. (2)
+K, Kw      law u = K x + Kw w_hat, eq. (3); matching B Kw + Bw = 0 (Theorem 2)
+L          observer gain; -L Bw Hurwitz (Theorem 1)
+e          estimation error e = w_hat - w, e' = -L Bw e - dw/dt, eqs. (4)-(5)
+alpha      bound on ||dw/dt|| (Assumption 1)
+M, beta    ||exp(-L Bw t)|| <= M exp(beta t), M >= 1, beta < 0; error bound alpha M / |beta|
+=========  ===========================================================================
+
+The data flow: ``load_model(...) -> SymbolicPlant``, ``.linearize(**p) -> LinearPlant``,
+``design(plant, ...) -> Design``, ``certify(design, alpha=...) -> Certificate``.
+"""
+
+from .certify import Certificate as Certificate
+from .certify import DecayBound as DecayBound
+from .certify import certify as certify
+from .design import Design as Design
+from .design import design as design
+from .errors import AssumptionError as AssumptionError
+from .errors import InfeasibleError as InfeasibleError
+from .errors import InputError as InputError
+from .errors import ModelError as ModelError
+from .errors import QfiError as QfiError
+from .errors import SolverError as SolverError
+from .plant import LinearPlant as LinearPlant
+from .symbolic import SymbolicPlant as SymbolicPlant
+from .symbolic import builtin_models as builtin_models
+from .symbolic import load_model as load_model
+
+__version__ = "0.1.0"

@@ -1,0 +1,170 @@
+"""The ``qfi-opt`` command line; it calls only the public API.
+
+Every user mistake ends as one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from typing import Any, NoReturn
+
+import numpy as np
+
+from . import __version__
+from .certify import Certificate, certify
+from .design import Design, design
+from .errors import QfiError
+from .symbolic import builtin_models, load_model
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr and exit status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _parse_set(items: Sequence[str]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise QfiError(f"--set expects NAME=VALUE; got {item!r}")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise QfiError(f"--set {name.strip()}: {value!r} is not a number") from None
+    return out
+
+
+def _add_model_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "model",
+        metavar="MODEL",
+        help=f"built-in model ({', '.join(builtin_models())}), a model .py file, or a .json/.toml "
+        "plant file with A, B, Bw (and optional Q, R, K, L)",
+    )
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a model parameter (repeatable), e.g. --set v=20")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
+    g = p.add_argument_group("design options")
+    g.add_argument("--K-method", choices=("lqr", "lmi"), default="lqr", help="how K is designed")
+    g.add_argument("--state-decay", type=float, help="decay rate [1/s] of A + B K for --K-method lmi")
+    g.add_argument("--observer-decay", type=float, help="decay rate [1/s] of -L Bw for the observer LMI")
+    g.add_argument("--max-observer-gain", type=float, help="bound on ||L|| in the observer LMI")
+    g.add_argument("--allow-mismatch", action="store_true",
+                   help="accept a disturbance outside range(B) (least-squares Kw)")
+
+
+def _design(args: argparse.Namespace) -> Design:
+    plant = load_model(args.model, **_parse_set(args.set)).linearize()
+    return design(
+        plant,
+        K_method=args.K_method,
+        state_decay=args.state_decay,
+        observer_decay=args.observer_decay,
+        max_observer_gain=args.max_observer_gain,
+        allow_mismatch=args.allow_mismatch,
+    )
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item())
+    return obj
+
+
+def _fmt(M: Any) -> str:
+    arr = np.atleast_2d(np.asarray(M, dtype=float))
+    rows = ["[" + ", ".join(f"{v: .6g}" for v in row) + "]" for row in arr]
+    return "[" + ", ".join(rows) + "]"
+
+
+def _design_text(d: Design) -> list[str]:
+    p = d.plant
+    params = ", ".join(f"{k}={v:g}" for k, v in p.parameters.items())
+    lines = [f"model      {p.name}" + (f" ({params})" if params else "")]
+    lines += [f"A          {_fmt(p.A)}", f"B          {_fmt(p.B)}", f"Bw         {_fmt(p.Bw)}"]
+    for a in d.assumptions:
+        lines.append(f"{'holds' if a.holds else 'FAILS':10} {a.name}: {a.detail}")
+    lines.append(f"K          {_fmt(d.K)}   ({d.K_method}; u = K x + Kw w_hat)")
+    lines.append(f"Kw         {_fmt(d.Kw)}   (B Kw + Bw residual {d.matching_residual:.2g})")
+    lines.append(f"L          {_fmt(d.L)}   ({d.L_method})")
+    eig_k = ", ".join(f"{z:.4g}" for z in d.eig_closed_loop)
+    eig_l = ", ".join(f"{z:.4g}" for z in d.eig_observer)
+    lines.append(f"eig(A+BK)  {eig_k}")
+    lines.append(f"eig(-LBw)  {eig_l}")
+    return lines
+
+
+def _certificate_text(c: Certificate) -> list[str]:
+    lines = _design_text(c.design)
+    lines.append(f"alpha      {c.alpha:g}   (bound on ||dw/dt||)")
+    lines.append(f"M, beta    {c.M:.6g}, {c.beta:.6g}   (||exp(-L Bw t)|| <= M exp(beta t))")
+    lines.append(f"error      ||w_hat - w|| -> <= {c.error_bound:.6g}   (Theorem 1: alpha M / |beta|)")
+    for k, v in c.state_bounds.items():
+        lines.append(f"state      ||x|| -> <= {v:.6g}   ({k})")
+    lines.append(f"verified   {'yes' if c.verified else 'NO'}")
+    lines += [f"note       {n}" for n in c.notes]
+    return lines
+
+
+def _cmd_design(args: argparse.Namespace) -> int:
+    d = _design(args)
+    if args.json:
+        print(json.dumps(_jsonable(d.summary()), indent=1))
+    else:
+        print("\n".join(_design_text(d)))
+    return 0
+
+
+def _cmd_certify(args: argparse.Namespace) -> int:
+    d = _design(args)
+    c = certify(d, alpha=args.alpha, w_max=args.w_max)
+    if args.json:
+        print(json.dumps(_jsonable(c.summary()), indent=1))
+    else:
+        print("\n".join(_certificate_text(c)))
+    return 0 if c.verified else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="qfi-opt", description="Quasi full information control: design, certify, simulate.")
+    parser.add_argument("--version", action="version", version=f"qfi-opt {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = sub.add_parser("design", help="design K, Kw and L for a model")
+    _add_model_args(p)
+    p.set_defaults(func=_cmd_design)
+    p = sub.add_parser("certify", help="design and certify M, beta, the error and the state bound")
+    _add_model_args(p)
+    p.add_argument("--alpha", type=float, required=True, help="bound on ||dw/dt|| (Assumption 1)")
+    p.add_argument("--w-max", type=float, help="bound on ||w|| (for a mismatched design's state bound)")
+    p.set_defaults(func=_cmd_certify)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except QfiError as exc:
+        print("qfi-opt: error: " + " ".join(str(exc).split()), file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

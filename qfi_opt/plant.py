@@ -1,0 +1,245 @@
+"""The linear plant (1) and the checks of the paper's Assumptions 2 and 3.
+
+A :class:`LinearPlant` is validated once, when it is made: every later stage may assume float64
+arrays of consistent shapes with finite entries.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .errors import AssumptionError, InputError
+
+if TYPE_CHECKING:
+    from .symbolic import SymbolicPlant
+
+__all__ = [
+    "MATCH_RTOL",
+    "RANK_RTOL",
+    "AssumptionCheck",
+    "LinearPlant",
+    "as_matrix",
+    "check_matching",
+    "check_stabilizable",
+]
+
+Array = NDArray[np.float64]
+
+#: Relative tolerance of the rank tests: a singular value below ``RANK_RTOL * scale`` counts as 0.
+RANK_RTOL = 1e-9
+#: Relative residual ``||B Kw + Bw|| / ||Bw||`` below which the disturbance counts as matched.
+MATCH_RTOL = 1e-9
+
+
+def as_matrix(value: ArrayLike, name: str, shape: tuple[int | None, int | None]) -> Array:
+    """Return ``value`` as a finite float64 matrix of the expected shape, or raise InputError.
+
+    A number is read as a 1 x 1 matrix; a flat list as a column when the expected shape has
+    one column. ``None`` in ``shape`` accepts any size along that axis.
+    """
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{name} must be a matrix of numbers; could not read it ({exc})") from None
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    elif arr.ndim == 1 and shape[1] == 1:
+        arr = arr.reshape(-1, 1)
+    elif arr.ndim == 1 and shape[0] == 1:
+        arr = arr.reshape(1, -1)
+    if arr.ndim != 2:
+        raise InputError(f"{name} must be a 2-D matrix; got an array of shape {arr.shape}")
+    want = tuple("any" if s is None else s for s in shape)
+    if any(s is not None and s != g for s, g in zip(shape, arr.shape, strict=True)):
+        raise InputError(
+            f"{name} has shape {arr.shape}; expected ({want[0]}, {want[1]})"
+        )
+    if arr.size == 0:
+        raise InputError(f"{name} is empty (shape {arr.shape})")
+    if not np.all(np.isfinite(arr)):
+        bad = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+        raise InputError(f"{name} has a non-finite entry {arr[bad]} at index {bad}; give finite numbers")
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class LinearPlant:
+    """The linear plant x' = A x + B u + Bw w of eq. (1).
+
+    Parameters
+    ----------
+    A : (n, n) array
+    B : (n, m) array
+    Bw : (n, nw) array
+    name : str
+        Used in messages and reports.
+    parameters : mapping
+        The parameter values the plant was linearized at (empty for a plant given by matrices).
+    model : SymbolicPlant, optional
+        The symbolic model the matrices came from; simulation uses its nonlinear f(x, u, w; p).
+    """
+
+    A: Array
+    B: Array
+    Bw: Array
+    name: str = "plant"
+    parameters: Mapping[str, float] = field(default_factory=dict)
+    model: SymbolicPlant | None = None
+
+    def __post_init__(self) -> None:
+        A = as_matrix(self.A, "A", (None, None))
+        if A.shape[0] != A.shape[1]:
+            raise InputError(f"A must be square; got shape {A.shape}")
+        n = A.shape[0]
+        B = as_matrix(self.B, "B", (n, None))
+        Bw = as_matrix(self.Bw, "Bw", (n, None))
+        for attr, arr in (("A", A), ("B", B), ("Bw", Bw)):
+            arr.setflags(write=False)
+            object.__setattr__(self, attr, arr)
+        object.__setattr__(self, "parameters", dict(self.parameters))
+
+    @property
+    def n(self) -> int:
+        """Number of states."""
+        return int(self.A.shape[0])
+
+    @property
+    def m(self) -> int:
+        """Number of control inputs."""
+        return int(self.B.shape[1])
+
+    @property
+    def nw(self) -> int:
+        """Number of disturbance inputs."""
+        return int(self.Bw.shape[1])
+
+    def __repr__(self) -> str:
+        return f"LinearPlant(name={self.name!r}, n={self.n}, m={self.m}, nw={self.nw})"
+
+
+@dataclass(frozen=True)
+class AssumptionCheck:
+    """Outcome of one of the paper's assumption checks, with the figure it rests on.
+
+    ``value`` is the smallest relative singular value (Assumption 2, PBH test) or the relative
+    matching residual (Assumption 3); ``tolerance`` is what it was compared with.
+    """
+
+    name: str
+    holds: bool
+    value: float
+    tolerance: float
+    detail: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "holds": self.holds,
+            "value": self.value,
+            "tolerance": self.tolerance,
+            "detail": self.detail,
+        }
+
+
+def _fmt_vec(v: NDArray[Any]) -> str:
+    parts = []
+    for z in np.atleast_1d(v):
+        if abs(complex(z).imag) > 1e-12:
+            parts.append(f"{complex(z).real:.4g}{complex(z).imag:+.4g}j")
+        else:
+            parts.append(f"{complex(z).real:.4g}")
+    return "[" + ", ".join(parts) + "]"
+
+
+def check_stabilizable(plant: LinearPlant, *, raise_error: bool = True) -> AssumptionCheck:
+    """Assumption 2 by the PBH test: rank [A - s I, B] = n for every eigenvalue s with Re s >= 0.
+
+    The rank is judged by the smallest singular value of [A - s I, B] relative to
+    ``max(1, ||[A, B]||)``, against :data:`RANK_RTOL`. The error names the mode that cannot be
+    stabilized (its eigenvalue and left eigenvector).
+    """
+    A, B = plant.A, plant.B
+    n = plant.n
+    scale = max(1.0, float(np.linalg.norm(np.hstack([A, B]), 2)))
+    eigs = np.linalg.eigvals(A)
+    worst = np.inf
+    worst_mode: tuple[complex, NDArray[Any]] | None = None
+    for s in eigs:
+        if s.real < -RANK_RTOL * scale:
+            continue
+        pencil = np.hstack([A - s * np.eye(n), B.astype(complex)])
+        u, sv, _ = np.linalg.svd(pencil)
+        smin = float(sv[-1]) / scale if sv.size == n else 0.0
+        if smin < worst:
+            worst = smin
+            worst_mode = (complex(s), u[:, -1].conj())
+    holds = worst >= RANK_RTOL
+    if worst_mode is None:
+        detail = "A has no eigenvalue with Re >= 0: (A, B) is stabilizable"
+        value = np.inf
+    else:
+        s, left = worst_mode
+        value = worst
+        detail = (
+            f"eigenvalue {_fmt_vec(np.array([s]))[1:-1]} of A: smallest relative singular value of "
+            f"[A - sI, B] is {worst:.3g} (tolerance {RANK_RTOL:g}); left eigenvector {_fmt_vec(left)}"
+        )
+    check = AssumptionCheck("Assumption 2 (stabilizable, PBH)", holds, float(value), RANK_RTOL, detail)
+    if raise_error and not holds:
+        assert worst_mode is not None
+        raise AssumptionError(
+            f"(A, B) is not stabilizable (Assumption 2): the mode with eigenvalue "
+            f"{_fmt_vec(np.array([worst_mode[0]]))[1:-1]} and left eigenvector "
+            f"{_fmt_vec(worst_mode[1])} cannot be moved by u (relative singular value {worst:.2g} "
+            f"< {RANK_RTOL:g}); add an input acting on that mode"
+        )
+    return check
+
+
+def matching_gain(plant: LinearPlant) -> tuple[Array, float]:
+    """Least-squares Kw with B Kw + Bw ~ 0, and the relative residual ||B Kw + Bw|| / ||Bw||.
+
+    Returns the minimum-norm least-squares solution Kw = -B^+ Bw (step 1 of the design procedure,
+    matching condition (2) of Theorem 2); the residual is 0 up to rounding when Assumption 3 holds.
+    """
+    Kw = -np.linalg.lstsq(plant.B, plant.Bw, rcond=None)[0]
+    norm_bw = float(np.linalg.norm(plant.Bw, 2))
+    residual = float(np.linalg.norm(plant.B @ Kw + plant.Bw, 2)) / norm_bw
+    return Kw, residual
+
+
+def check_matching(plant: LinearPlant, *, raise_error: bool = True) -> AssumptionCheck:
+    """Assumption 3, R(Bw) in R(B), by the least-squares residual of B Kw + Bw = 0.
+
+    Also checks that Bw has independent columns: otherwise L Bw is singular for every L and
+    -L Bw cannot be Hurwitz (Theorem 1 needs it).
+    """
+    Bw = plant.Bw
+    if float(np.linalg.norm(Bw, 2)) == 0.0:
+        raise InputError("Bw is zero: the plant has no disturbance input; give a nonzero Bw")
+    sv = np.linalg.svd(Bw, compute_uv=False)
+    if sv.size < plant.nw or sv[-1] < RANK_RTOL * sv[0]:
+        raise AssumptionError(
+            f"the columns of Bw are linearly dependent (relative singular value "
+            f"{(sv[-1] / sv[0]) if sv.size == plant.nw else 0.0:.2g}): -L Bw is singular for every "
+            f"L, so no observer gain makes it Hurwitz; merge the dependent disturbance channels"
+        )
+    _, residual = matching_gain(plant)
+    holds = residual <= MATCH_RTOL
+    detail = (
+        f"relative residual ||B Kw + Bw|| / ||Bw|| = {residual:.3g} of the least-squares Kw "
+        f"(tolerance {MATCH_RTOL:g})"
+    )
+    check = AssumptionCheck("Assumption 3 (matching, R(Bw) in R(B))", holds, residual, MATCH_RTOL, detail)
+    if raise_error and not holds:
+        raise AssumptionError(
+            f"the disturbance is not matched (Assumption 3 fails): no Kw gives B Kw + Bw = 0, the "
+            f"least-squares residual is {residual:.3g} relative to ||Bw|| (tolerance {MATCH_RTOL:g}); "
+            f"pass allow_mismatch=True (CLI: --allow-mismatch) for least-squares compensation"
+        )
+    return check
