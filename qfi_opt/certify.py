@@ -178,6 +178,8 @@ class Certificate:
         Q of the invariant ellipsoid z' Q^-1 z <= alpha^2 of (15), z = [x; e], and its rate.
     w_max : float or None
         The bound on ||w|| a mismatched design's state bound rests on.
+    BKw_norm : float
+        A proven upper bound on ||B Kw|| (the coupling of e into x in (15)).
     verified : bool
         True only when M, beta and the error bound are proven and so is every finite state bound.
     notes : tuple of str
@@ -196,6 +198,7 @@ class Certificate:
     ellipsoid_Q: Array | None
     ellipsoid_rate: float | None
     w_max: float | None
+    BKw_norm: float
     verified: bool
     notes: tuple[str, ...] = field(default=())
 
@@ -206,24 +209,43 @@ class Certificate:
         return self.M * decay * e0 + self.alpha * self.M / abs(self.beta) * (1.0 - decay)
 
     def state_envelope(self, t: Array, x0: Array, e0: Array) -> Array:
-        """A proven bound on ||x(t)|| from the invariant ellipsoid (inf if it did not verify).
+        """A bound on ||x(t)|| for all t >= 0 from x(0) = x0, e(0) = e0 (transient included).
 
-        V(t) = z'Q^-1 z <= e^{-lam t} V(0) + alpha^2 (1 - e^{-lam t}) and ||x||^2 <=
-        lambda_max(Q_xx) V.
+        The smaller of two envelopes (each inf when its certificate did not verify):
+
+        * cascade (proof of Corollary 2): with eps(t) the envelope (8) of ||e||,
+          ||x(t)|| <= M0 e^{beta0 t} ||x0|| + M0 ||B Kw|| int_0^t e^{beta0 (t-s)} eps(s) ds
+          (+ M0 ||B Kw + Bw|| w_max / |beta0| when mismatched), in closed form;
+        * ellipsoid: V = z'Q^-1 z <= e^{-lam t} V(0) + alpha^2 (1 - e^{-lam t}) and
+          ||x||^2 <= lambda_max(Q_xx) V, z = [x; e].
+
+        Evaluated in floating point (for comparisons with simulations, not as a proof).
         """
         t = np.asarray(t, dtype=np.float64)
-        if self.ellipsoid_Q is None or self.ellipsoid_rate is None or not math.isfinite(
+        x0n = float(np.linalg.norm(np.ravel(x0)))
+        e0n = float(np.linalg.norm(np.ravel(e0)))
+        out = np.full(t.shape, math.inf)
+        cl = self.closed_loop
+        if cl.verified and math.isfinite(self.state_bounds.get("cascade", math.inf)):
+            b0, b = cl.beta, self.beta
+            E = self.error_bound
+            if abs(b - b0) > 1e-9 * abs(b0):
+                phi = (np.exp(b * t) - np.exp(b0 * t)) / (b - b0)
+            else:
+                phi = t * np.exp(b0 * t)
+            transient = cl.M * np.exp(b0 * t) * x0n + cl.M * self.BKw_norm * self.M * e0n * phi
+            out = np.minimum(out, self.state_bounds["cascade"] + transient)
+        if self.ellipsoid_Q is not None and self.ellipsoid_rate is not None and math.isfinite(
             self.state_bounds.get("ellipsoid", math.inf)
         ):
-            return np.full(t.shape, math.inf)
-        z0 = np.concatenate([np.ravel(x0), np.ravel(e0)])
-        Q = self.ellipsoid_Q
-        V0 = float(z0 @ np.linalg.solve(Q, z0)) * (1.0 + 1e-9)
-        n = self.design.plant.n
-        qx = float(np.linalg.eigvalsh(Q[:n, :n])[-1]) * (1.0 + 1e-9)
-        lam = self.ellipsoid_rate
-        V = np.exp(-lam * t) * V0 + self.alpha**2 * (1.0 - np.exp(-lam * t))
-        return np.sqrt(qx * V)
+            z0 = np.concatenate([np.ravel(x0), np.ravel(e0)])
+            Q = self.ellipsoid_Q
+            V0 = float(z0 @ np.linalg.solve(Q, z0)) * (1.0 + 1e-9)
+            n = self.design.plant.n
+            qx = float(np.linalg.eigvalsh(Q[:n, :n])[-1]) * (1.0 + 1e-9)
+            decay = np.exp(-self.ellipsoid_rate * t)
+            out = np.minimum(out, np.sqrt(qx * (decay * V0 + self.alpha**2 * (1.0 - decay))))
+        return out
 
     def summary(self) -> dict[str, Any]:
         out = self.design.summary()
@@ -382,6 +404,7 @@ def certify(design: Design, *, alpha: float, w_max: float | None = None, ellipso
         ellipsoid_Q=Q_ell,
         ellipsoid_rate=rate,
         w_max=w_max,
+        BKw_norm=nbkw,
         verified=verified,
         notes=tuple(notes),
     )

@@ -1,0 +1,232 @@
+"""Closed-loop simulation: plant (1), observer (2) and law (3) through a CasADi integrator.
+
+The loop is assembled as CasADi expressions from the model's own f(x, u, w; p), so a nonlinear
+model file simulates unchanged; the observer uses the design's A and B, as eq. (2) says. The
+integrated state is z = [x; p] with w_hat = p + L x.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .certify import Certificate
+from .design import Design
+from .disturbances import AnyDisturbance, as_disturbance
+from .errors import InputError, SolverError
+from .plant import as_matrix
+
+__all__ = ["EnvelopeCheck", "Trajectory", "simulate"]
+
+Array = NDArray[np.float64]
+
+#: Default integrator tolerances (CVODES); tight so that the simulation checks the bounds, not
+#: the integrator.
+RTOL = 1e-10
+ATOL = 1e-12
+#: Relative slack allowed when a simulated norm is compared with a proven bound (integration error).
+CHECK_RTOL = 1e-6
+
+
+@dataclass(frozen=True)
+class EnvelopeCheck:
+    """The simulated trajectory against a certificate.
+
+    ``error_ratio``: max_t ||e(t)|| / envelope (8); ``state_envelope_ratio``: max_t ||x(t)|| / the
+    certificate's state envelope (all t); ``state_ratio``: max ||x(t)|| / state_bound over
+    t >= ``transient`` (nan when not evaluated). ``ok`` when all are <= 1 and the disturbance's
+    alpha does not exceed the certified alpha.
+    """
+
+    error_ratio: float
+    state_ratio: float
+    state_envelope_ratio: float
+    transient: float
+    alpha_used: float | None
+    alpha_certified: float
+    ok: bool
+    reason: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """A simulated closed loop on the output grid.
+
+    Attributes
+    ----------
+    t : (T,) array
+    x : (T, n) array
+    w, w_hat, e : (T, nw) arrays
+        Disturbance, its estimate, and e = w_hat - w (eq. (4)).
+    u : (T, m) array
+    compensate : bool
+        False for the baseline law u = K x.
+    design : Design
+    disturbance : the disturbance object used
+    """
+
+    t: Array
+    x: Array
+    w: Array
+    w_hat: Array
+    e: Array
+    u: Array
+    compensate: bool
+    design: Design
+    disturbance: AnyDisturbance
+
+    def check(self, certificate: Certificate, *, transient: float | None = None) -> EnvelopeCheck:
+        """Compare with a certificate.
+
+        * ||e(t)|| must stay inside the whole envelope of eq. (8) (transient included);
+        * ||x(t)|| must stay inside the certificate's state envelope (transient included), and,
+          once transients have passed, inside the ultimate ``state_bound``. By default the
+          transient ends when the envelope is within 1 % of the ultimate bound (not evaluated
+          when that bound is 0, i.e. alpha = 0).
+
+        Integration error is allowed for as a slack of CHECK_RTOL times the signal's size.
+        """
+        c = certificate
+        alpha_used = getattr(self.disturbance, "alpha", None)
+        e_norm = np.linalg.norm(self.e, axis=1)
+        x_norm = np.linalg.norm(self.x, axis=1)
+        e_slack = CHECK_RTOL * float(np.max(e_norm)) + 100.0 * ATOL
+        x_slack = CHECK_RTOL * float(np.max(x_norm)) + 100.0 * ATOL
+        env = c.error_envelope(self.t, float(e_norm[0]))
+        error_ratio = float(np.max(e_norm / (env + e_slack)))
+        envx = c.state_envelope(self.t, self.x[0], self.e[0])
+        state_env_ratio = float(np.max(x_norm / (envx + x_slack)))
+        if transient is None:
+            close = envx <= 1.01 * c.state_bound
+            transient = float(self.t[np.argmax(close)]) if c.state_bound > 0 and close.any() else math.inf
+        late = self.t >= transient
+        state_ratio = float(np.max(x_norm[late]) / (c.state_bound + x_slack)) if late.any() else math.nan
+        reasons = []
+        if not self.compensate:
+            reasons.append("baseline loop u = K x: the certificate is about the QFI law")
+        if alpha_used is None:
+            reasons.append("the disturbance's alpha is unknown")
+        elif alpha_used > c.alpha * (1 + 1e-12):
+            reasons.append(f"the disturbance's alpha {alpha_used:.4g} exceeds the certified {c.alpha:.4g}")
+        if error_ratio > 1.0:
+            reasons.append(f"||e|| leaves the envelope of eq. (8) (ratio {error_ratio:.4g})")
+        if state_env_ratio > 1.0:
+            reasons.append(f"||x|| leaves the state envelope (ratio {state_env_ratio:.4g})")
+        if state_ratio > 1.0:
+            reasons.append(f"||x|| exceeds the state bound after t = {transient:.3g} s (ratio {state_ratio:.4g})")
+        return EnvelopeCheck(
+            error_ratio, state_ratio, state_env_ratio, float(transient), alpha_used, c.alpha,
+            not reasons, "; ".join(reasons) or "inside every certified bound",
+        )
+
+
+def _closed_loop_rhs(d: Design, dist: AnyDisturbance, compensate: bool) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """CasADi expressions z' = g(z, t) of plant + observer (2) + law (3), z = [x; p]."""
+    plant = d.plant
+    n, nw = plant.n, plant.nw
+    z = ca.SX.sym("z", n + nw)
+    t = ca.SX.sym("t")
+    x, p = z[:n], z[n:]
+    A, B, Bw = (ca.DM(M) for M in (plant.A, plant.B, plant.Bw))
+    K, Kw, L = ca.DM(d.K), ca.DM(d.Kw), ca.DM(d.L)
+    w_hat = p + ca.mtimes(L, x)
+    u = ca.mtimes(K, x) + (ca.mtimes(Kw, w_hat) if compensate else 0)
+    w = ca.vertcat(dist(t))
+    model = plant.model
+    if model is not None:
+        pvec = ca.DM(model.parameter_vector(model.resolve(**plant.parameters)))
+        xdot = model.f(x, u, w, pvec)
+    else:
+        xdot = ca.mtimes(A, x) + ca.mtimes(B, u) + ca.mtimes(Bw, w)
+    pdot = -ca.mtimes(ca.mtimes(L, Bw), w_hat) - ca.mtimes(L, ca.mtimes(A, x) + ca.mtimes(B, u))
+    return z, t, ca.vertcat(xdot, pdot), ca.vertcat(u, w_hat, w)
+
+
+def simulate(
+    design: Design,
+    *,
+    x0: ArrayLike,
+    w: Any,
+    t_final: float,
+    dt: float,
+    w_hat0: ArrayLike | None = None,
+    compensate: bool = True,
+    plugin: str = "cvodes",
+    rtol: float = RTOL,
+    atol: float = ATOL,
+) -> Trajectory:
+    """Simulate the plant with the QFI law (or the baseline u = K x) from x0 under w.
+
+    Parameters
+    ----------
+    design : Design
+    x0 : (n,) array
+    w : number, (nw,) array, callable of t, (times, samples) pair or a qfi_opt.disturbances object
+    t_final, dt : float
+        Output grid 0, dt, ..., t_final (t_final is included).
+    w_hat0 : (nw,) array, optional
+        Initial estimate; default 0 (so e(0) = -w(0)).
+    compensate : bool
+        False simulates the baseline loop u = K x the paper compares against.
+    plugin : str
+        CasADi integrator plugin ("cvodes", "idas", "rk", "collocation", ...).
+    rtol, atol : float
+        Integrator tolerances (used by cvodes and idas).
+    """
+    if not isinstance(design, Design):
+        raise InputError(f"simulate needs a Design; got {type(design).__name__}")
+    plant = design.plant
+    n, nw = plant.n, plant.nw
+    x0v = as_matrix(x0, "x0", (n, 1))[:, 0]
+    wh0 = np.zeros(nw) if w_hat0 is None else as_matrix(w_hat0, "w_hat0", (nw, 1))[:, 0]
+    try:
+        t_final, dt = float(t_final), float(dt)
+    except (TypeError, ValueError):
+        raise InputError("t_final and dt must be numbers") from None
+    if not (math.isfinite(t_final) and t_final > 0):
+        raise InputError(f"t_final must be a positive number of seconds; got {t_final}")
+    if not (math.isfinite(dt) and 0 < dt <= t_final):
+        raise InputError(f"dt must be positive and at most t_final; got {dt}")
+    steps = int(round(t_final / dt))
+    if steps > 10_000_000:
+        raise InputError(f"t_final / dt = {steps} output samples is too many; use a larger dt")
+    dist = as_disturbance(w, nw)
+    tgrid = np.linspace(0.0, steps * dt, steps + 1)
+    z, t, rhs, outs = _closed_loop_rhs(design, dist, compensate)
+    opts: dict[str, Any] = {}
+    if plugin in ("cvodes", "idas"):
+        # a step no longer than the output interval, so no feature of w(t) is stepped over
+        opts = {"abstol": atol, "reltol": rtol, "max_num_steps": 100000, "max_step_size": dt}
+    try:
+        integ = ca.integrator("closed_loop", plugin, {"x": z, "t": t, "ode": rhs}, 0.0, tgrid[1:], opts)
+    except RuntimeError as exc:
+        raise InputError(f"cannot build a {plugin!r} integrator: {str(exc).splitlines()[-1]}") from None
+    z0 = np.concatenate([x0v, wh0 - design.L @ x0v])  # p(0) = w_hat(0) - L x(0)
+    try:
+        zf = np.array(integ(x0=z0)["xf"], dtype=np.float64)
+    except RuntimeError as exc:
+        raise SolverError(f"the integrator failed: {str(exc).splitlines()[-1]}") from None
+    Z = np.hstack([z0[:, None], zf]).T
+    out_fun = ca.Function("outs", [z, t], [outs]).map(tgrid.size)
+    O = np.array(out_fun(Z.T, tgrid[None, :]), dtype=np.float64).T
+    m = plant.m
+    u, w_hat, wv = O[:, :m], O[:, m : m + nw], O[:, m + nw :]
+    return Trajectory(
+        t=tgrid,
+        x=Z[:, :n],
+        w=wv,
+        w_hat=w_hat,
+        e=w_hat - wv,
+        u=u,
+        compensate=compensate,
+        design=design,
+        disturbance=dist,
+    )
