@@ -38,8 +38,12 @@ class Parameters:
     b: float = parameter(1.4, "m", "rear axle to centre of gravity", source=_PAPER, lower=0.0)
     kf: float = parameter(64000.0, "N/rad", "front cornering stiffness", source=_PAPER, lower=0.0)
     kr: float = parameter(52000.0, "N/rad", "rear cornering stiffness", source=_PAPER, lower=0.0)
-    lw: float = parameter(0.2, "m", "centre of gravity to the crosswind force's point", source=_PAPER)
-    v: float = parameter(30.0, "m/s", "longitudinal speed (scheduling parameter)", source=_SEC, lower=0.0)
+    lw: float = parameter(
+        0.2, "m", "centre of gravity to the crosswind force's point", source=_PAPER
+    )
+    v: float = parameter(
+        30.0, "m/s", "longitudinal speed (scheduling parameter)", source=_SEC, lower=0.0
+    )
     rho: float = parameter(1.2258, "kg/m^3", "air density", source=_SEC, lower=0.0)
     CF: float = parameter(0.7, "1", "aerodynamic side-force coefficient", source=_SEC, lower=0.0)
     Ac: float = parameter(0.001, "m^2", "characteristic area", source=_SEC, lower=0.0)

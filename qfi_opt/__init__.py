@@ -19,9 +19,12 @@ M, beta    ||exp(-L Bw t)|| <= M exp(beta t), M >= 1, beta < 0; error bound alph
 =========  ===========================================================================
 
 The data flow: ``load_model(...) -> SymbolicPlant``, ``.linearize(**p) -> LinearPlant``,
-``design(plant, ...) -> Design``, ``certify(design, alpha=...) -> Certificate``.
+``design(plant, ...) -> Design``, ``certify(design, alpha=...) -> Certificate``,
+``simulate(design, x0=..., w=..., t_final=..., dt=...) -> Trajectory`` (``qfi_opt.disturbances``
+holds the disturbance library), ``reproduce(out)`` for the paper's figures and numbers.
 """
 
+from . import disturbances as disturbances
 from .certify import Certificate as Certificate
 from .certify import DecayBound as DecayBound
 from .certify import certify as certify
@@ -34,6 +37,10 @@ from .errors import ModelError as ModelError
 from .errors import QfiError as QfiError
 from .errors import SolverError as SolverError
 from .plant import LinearPlant as LinearPlant
+from .reproduce import reproduce as reproduce
+from .simulate import EnvelopeCheck as EnvelopeCheck
+from .simulate import Trajectory as Trajectory
+from .simulate import simulate as simulate
 from .symbolic import SymbolicPlant as SymbolicPlant
 from .symbolic import builtin_models as builtin_models
 from .symbolic import load_model as load_model

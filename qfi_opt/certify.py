@@ -30,7 +30,14 @@ from numpy.typing import NDArray
 from . import lmi
 from .design import Design
 from .errors import InfeasibleError, InputError, SolverError
-from .verify import Enclosure, exact, is_positive_definite, max_eig_upper, min_eig_lower, norm2_upper
+from .verify import (
+    Enclosure,
+    exact,
+    is_positive_definite,
+    max_eig_upper,
+    min_eig_lower,
+    norm2_upper,
+)
 
 __all__ = ["Certificate", "DecayBound", "certify", "decay_bound"]
 
@@ -65,8 +72,15 @@ class DecayBound:
         return self.M * np.exp(self.beta * np.asarray(t)) * z0
 
     def as_dict(self) -> dict[str, Any]:
-        return {"M": self.M, "beta": self.beta, "P": self.P.tolist(), "margin": self.margin,
-                "p_min": self.p_min, "verified": self.verified, "method": self.method}
+        return {
+            "M": self.M,
+            "beta": self.beta,
+            "P": self.P.tolist(),
+            "margin": self.margin,
+            "p_min": self.p_min,
+            "verified": self.verified,
+            "method": self.method,
+        }
 
 
 def _verify_decay(F: Enclosure, P: Array, method: str) -> DecayBound | None:
@@ -107,7 +121,9 @@ def decay_bound(F_enc: Enclosure, *, search: bool = True) -> DecayBound:
     n = F.shape[0]
     s = float(np.max(np.linalg.eigvals(F).real))
     if not s < 0:
-        raise InfeasibleError(f"the matrix is not Hurwitz (spectral abscissa {s:.6g}); no (M, beta) exists")
+        raise InfeasibleError(
+            f"the matrix is not Hurwitz (spectral abscissa {s:.6g}); no (M, beta) exists"
+        )
     best = _verify_decay(F_enc, np.eye(n), "identity")
     if best is not None and best.verified and best.ratio <= (1.0 + 1e-6) / abs(s):
         return best  # M = 1 and beta = s: the smallest M / |beta| possible
@@ -129,7 +145,11 @@ def decay_bound(F_enc: Enclosure, *, search: bool = True) -> DecayBound:
             return math.inf
         cand = _verify_decay(F_enc, P, "decay-rate LMI")
         r = cand.ratio if cand is not None and cand.verified else math.inf
-        if cand is not None and cand.verified and (best is None or not best.verified or r < best.ratio):
+        if (
+            cand is not None
+            and cand.verified
+            and (best is None or not best.verified or r < best.ratio)
+        ):
             best = cand
         cache[theta] = r
         return r
@@ -228,15 +248,16 @@ class Certificate:
         cl = self.closed_loop
         if cl.verified and math.isfinite(self.state_bounds.get("cascade", math.inf)):
             b0, b = cl.beta, self.beta
-            E = self.error_bound
             if abs(b - b0) > 1e-9 * abs(b0):
                 phi = (np.exp(b * t) - np.exp(b0 * t)) / (b - b0)
             else:
                 phi = t * np.exp(b0 * t)
             transient = cl.M * np.exp(b0 * t) * x0n + cl.M * self.BKw_norm * self.M * e0n * phi
             out = np.minimum(out, self.state_bounds["cascade"] + transient)
-        if self.ellipsoid_Q is not None and self.ellipsoid_rate is not None and math.isfinite(
-            self.state_bounds.get("ellipsoid", math.inf)
+        if (
+            self.ellipsoid_Q is not None
+            and self.ellipsoid_rate is not None
+            and math.isfinite(self.state_bounds.get("ellipsoid", math.inf))
         ):
             z0 = np.concatenate([np.ravel(x0), np.ravel(e0)])
             Q = self.ellipsoid_Q
@@ -278,8 +299,9 @@ def _loop_enclosures(d: Design) -> tuple[Enclosure, Enclosure, Enclosure]:
     return AK, F, BKw
 
 
-def _ellipsoid_bound(d: Design, AK: Enclosure, F: Enclosure, BKw: Enclosure, rate_max: float
-                     ) -> tuple[float, Array | None, float | None]:
+def _ellipsoid_bound(
+    d: Design, AK: Enclosure, F: Enclosure, BKw: Enclosure, rate_max: float
+) -> tuple[float, Array | None, float | None]:
     """Invariant ellipsoid of (15) for ||dw/dt|| <= 1: the proven limsup ||x||, Q and its rate."""
     n, nw = d.plant.n, d.plant.nw
     top = np.hstack([AK.mid, BKw.mid])
@@ -307,7 +329,12 @@ def _ellipsoid_bound(d: Design, AK: Enclosure, F: Enclosure, BKw: Enclosure, rat
         top_blk = blk_top + blk_top.T + Qe.scale(lam)
         N = Enclosure(
             np.block([[top_blk.mid, G], [G.T, -lam * np.eye(nw)]]),
-            np.block([[top_blk.rad, np.zeros((n + nw, nw))], [np.zeros((nw, n + nw)), np.zeros((nw, nw))]]),
+            np.block(
+                [
+                    [top_blk.rad, np.zeros((n + nw, nw))],
+                    [np.zeros((nw, n + nw)), np.zeros((nw, nw))],
+                ]
+            ),
         )
         if not bool(is_positive_definite(-N)):
             return math.inf
@@ -334,8 +361,9 @@ def _ellipsoid_bound(d: Design, AK: Enclosure, F: Enclosure, BKw: Enclosure, rat
     return best
 
 
-def certify(design: Design, *, alpha: float, w_max: float | None = None, ellipsoid: bool = True
-            ) -> Certificate:
+def certify(
+    design: Design, *, alpha: float, w_max: float | None = None, ellipsoid: bool = True
+) -> Certificate:
     """Certify a design under ||dw/dt|| <= alpha (Assumption 1): Theorem 1 and Theorem 2(b).
 
     Parameters
@@ -353,7 +381,9 @@ def certify(design: Design, *, alpha: float, w_max: float | None = None, ellipso
     Certificate
     """
     if not isinstance(design, Design):
-        raise InputError(f"certify needs a Design; got {type(design).__name__} (use qfi_opt.design(...))")
+        raise InputError(
+            f"certify needs a Design; got {type(design).__name__} (use qfi_opt.design(...))"
+        )
     try:
         alpha = float(alpha)
     except (TypeError, ValueError):

@@ -50,16 +50,28 @@ def _add_model_args(p: argparse.ArgumentParser) -> None:
         help=f"built-in model ({', '.join(builtin_models())}), a model .py file, or a .json/.toml "
         "plant file with A, B, Bw (and optional Q, R, K, L)",
     )
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="override a model parameter (repeatable), e.g. --set v=20")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a model parameter (repeatable), e.g. --set v=20",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a summary")
     g = p.add_argument_group("design options")
     g.add_argument("--K-method", choices=("lqr", "lmi"), default="lqr", help="how K is designed")
-    g.add_argument("--state-decay", type=float, help="decay rate [1/s] of A + B K for --K-method lmi")
-    g.add_argument("--observer-decay", type=float, help="decay rate [1/s] of -L Bw for the observer LMI")
+    g.add_argument(
+        "--state-decay", type=float, help="decay rate [1/s] of A + B K for --K-method lmi"
+    )
+    g.add_argument(
+        "--observer-decay", type=float, help="decay rate [1/s] of -L Bw for the observer LMI"
+    )
     g.add_argument("--max-observer-gain", type=float, help="bound on ||L|| in the observer LMI")
-    g.add_argument("--allow-mismatch", action="store_true",
-                   help="accept a disturbance outside range(B) (least-squares Kw)")
+    g.add_argument(
+        "--allow-mismatch",
+        action="store_true",
+        help="accept a disturbance outside range(B) (least-squares Kw)",
+    )
 
 
 def _design(args: argparse.Namespace) -> Design:
@@ -113,7 +125,9 @@ def _certificate_text(c: Certificate) -> list[str]:
     lines = _design_text(c.design)
     lines.append(f"alpha      {c.alpha:g}   (bound on ||dw/dt||)")
     lines.append(f"M, beta    {c.M:.6g}, {c.beta:.6g}   (||exp(-L Bw t)|| <= M exp(beta t))")
-    lines.append(f"error      ||w_hat - w|| -> <= {c.error_bound:.6g}   (Theorem 1: alpha M / |beta|)")
+    lines.append(
+        f"error      ||w_hat - w|| -> <= {c.error_bound:.6g}   (Theorem 1: alpha M / |beta|)"
+    )
     for k, v in c.state_bounds.items():
         lines.append(f"state      ||x|| -> <= {v:.6g}   ({k})")
     lines.append(f"verified   {'yes' if c.verified else 'NO'}")
@@ -140,8 +154,107 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     return 0 if c.verified else 1
 
 
+def _parse_vector(text: str, name: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        raise QfiError(f"{name} must be comma-separated numbers, e.g. 0,0; got {text!r}") from None
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from .disturbances import parse_disturbance
+    from .figures import plot_responses
+    from .output import atomic_dir, check_target, write_json
+    from .simulate import simulate
+
+    check_target(args.out, force=args.force)
+    d = _design(args)
+    plant = d.plant
+    dist = parse_disturbance(args.disturbance, plant)
+    x0 = _parse_vector(args.x0, "--x0") if args.x0 else [0.0] * plant.n
+    dt = args.dt if args.dt is not None else args.t_final / 1000.0
+    with atomic_dir(args.out, force=args.force) as tmp:
+        runs = {
+            "qfi": simulate(d, x0=x0, w=dist, t_final=args.t_final, dt=dt),
+            "baseline": simulate(d, x0=x0, w=dist, t_final=args.t_final, dt=dt, compensate=False),
+        }
+        alpha = getattr(dist, "alpha", None)
+        check = None
+        if alpha is not None:
+            check = runs["qfi"].check(certify(d, alpha=alpha, w_max=args.w_max)).as_dict()
+        model = plant.model
+        names_x = [s.name for s in model.states] if model else [f"x{i + 1}" for i in range(plant.n)]
+        names_u = [s.name for s in model.inputs] if model else [f"u{i + 1}" for i in range(plant.m)]
+        names_w = (
+            [s.name for s in model.disturbances]
+            if model
+            else [f"w{i + 1}" for i in range(plant.nw)]
+        )
+        header = [
+            "law",
+            "t",
+            *names_x,
+            *names_u,
+            *[f"{w}" for w in names_w],
+            *[f"{w}_hat" for w in names_w],
+            *[f"e_{w}" for w in names_w],
+        ]
+        lines = [",".join(header)]
+        for law, tr in runs.items():
+            data = np.hstack([tr.t[:, None], tr.x, tr.u, tr.w, tr.w_hat, tr.e])
+            lines += [law + "," + ",".join(f"{v:.17g}" for v in row) for row in data]
+        (tmp / "trajectory.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+        write_json(
+            tmp / "trajectory.json",
+            {
+                "model": plant.name,
+                "parameters": plant.parameters,
+                "disturbance": dist.describe(),
+                "alpha": alpha,
+                "x0": x0,
+                "dt": dt,
+                "t_final": args.t_final,
+                "K": d.K,
+                "Kw": d.Kw,
+                "L": d.L,
+                "check": check,
+                "states": names_x,
+                "inputs": names_u,
+                "disturbances": names_w,
+                **{
+                    law: {"t": tr.t, "x": tr.x, "u": tr.u, "w": tr.w, "w_hat": tr.w_hat, "e": tr.e}
+                    for law, tr in runs.items()
+                },
+            },
+        )
+        plot_responses(
+            [(runs["qfi"], runs["baseline"])],
+            tmp / "trajectory.png",
+            titles=[f"{plant.name}: {dist.describe()}"],
+        )
+    print(f"wrote {args.out}/trajectory.csv, trajectory.json, trajectory.png")
+    if check is not None:
+        print(f"check against the certificate (alpha = {alpha:.4g}): {check['reason']}")
+    return 0
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from .output import check_target
+    from .reproduce import reproduce
+
+    check_target(args.out, force=args.force)
+    rows = reproduce(args.out, dt=args.dt, force=args.force)
+    width = max(len(r.id) for r in rows)
+    for r in rows:
+        print(f"{r.id:<{width}}  {r.verdict:<15} {r.quantity}")
+    print(f"wrote {args.out}/fig2.png, fig3.png, fig5.png, table.json, table.md")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="qfi-opt", description="Quasi full information control: design, certify, simulate.")
+    parser = _Parser(
+        prog="qfi-opt", description="Quasi full information control: design, certify, simulate."
+    )
     parser.add_argument("--version", action="version", version=f"qfi-opt {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     p = sub.add_parser("design", help="design K, Kw and L for a model")
@@ -150,8 +263,31 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("certify", help="design and certify M, beta, the error and the state bound")
     _add_model_args(p)
     p.add_argument("--alpha", type=float, required=True, help="bound on ||dw/dt|| (Assumption 1)")
-    p.add_argument("--w-max", type=float, help="bound on ||w|| (for a mismatched design's state bound)")
+    p.add_argument(
+        "--w-max", type=float, help="bound on ||w|| (for a mismatched design's state bound)"
+    )
     p.set_defaults(func=_cmd_certify)
+    p = sub.add_parser("simulate", help="simulate the QFI law and the baseline LQR loop")
+    _add_model_args(p)
+    p.add_argument(
+        "--disturbance",
+        required=True,
+        metavar="SPEC",
+        help="constant:5 | step:amp=1,t0=1,rise=0.5 | ramp:slope=0.1 | sin:amp=1,omega=2 | "
+        "gust:amp=1,t0=1,duration=2 | crosswind:vw=10[,rise=1][,gust=2] | samples:FILE.csv",
+    )
+    p.add_argument("--t-final", type=float, required=True, help="simulated time [s]")
+    p.add_argument("--dt", type=float, help="output interval [s] (default t_final / 1000)")
+    p.add_argument("--x0", help="initial state, comma-separated (default 0)")
+    p.add_argument("--w-max", type=float, help="bound on ||w|| (for a mismatched design's check)")
+    p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    p.set_defaults(func=_cmd_simulate)
+    p = sub.add_parser("reproduce", help="reproduce the paper's Figs. 2, 3, 5 and its numbers")
+    p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
+    p.add_argument("--dt", type=float, default=0.01, help="output interval of the simulations [s]")
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    p.set_defaults(func=_cmd_reproduce)
     return parser
 
 

@@ -18,7 +18,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import lmi
 from .errors import InfeasibleError, InputError
-from .plant import AssumptionCheck, LinearPlant, as_matrix, check_matching, check_stabilizable, matching_gain
+from .plant import (
+    AssumptionCheck,
+    LinearPlant,
+    as_matrix,
+    check_matching,
+    check_stabilizable,
+    matching_gain,
+)
 
 __all__ = ["Design", "design", "lqr"]
 
@@ -85,14 +92,15 @@ class Design:
 
     @property
     def eig_closed_loop(self) -> NDArray[np.complex128]:
-        return np.linalg.eigvals(self.closed_loop)
+        return np.asarray(np.linalg.eigvals(self.closed_loop), dtype=np.complex128)
 
     @property
     def eig_observer(self) -> NDArray[np.complex128]:
-        return np.linalg.eigvals(self.observer_matrix)
+        return np.asarray(np.linalg.eigvals(self.observer_matrix), dtype=np.complex128)
 
     def summary(self) -> dict[str, Any]:
         """Plain data for JSON output."""
+
         def c(z: NDArray[np.complex128]) -> list[list[float]]:
             return [[float(v.real), float(v.imag)] for v in z]
 
@@ -131,7 +139,9 @@ def _spd(value: ArrayLike, name: str, size: int, *, definite: bool) -> Array:
     if definite and lam <= tol:
         raise InputError(f"{name} must be positive definite; its smallest eigenvalue is {lam:.3g}")
     if not definite and lam < -tol:
-        raise InputError(f"{name} must be positive semidefinite; its smallest eigenvalue is {lam:.3g}")
+        raise InputError(
+            f"{name} must be positive semidefinite; its smallest eigenvalue is {lam:.3g}"
+        )
     return M
 
 
@@ -220,7 +230,9 @@ def design(
     InputError, AssumptionError, InfeasibleError, SolverError
     """
     if not isinstance(plant, LinearPlant):
-        raise InputError(f"design needs a LinearPlant; got {type(plant).__name__} (use load_model(...).linearize())")
+        raise InputError(
+            f"design needs a LinearPlant; got {type(plant).__name__} (use load_model(...).linearize())"
+        )
     n, m, nw = plant.n, plant.m, plant.nw
     defaults: dict[str, Array] = dict(plant.model.weights) if plant.model is not None else {}
     Q = defaults.get("Q") if Q is None else Q
@@ -229,8 +241,11 @@ def design(
     L = defaults.get("L") if L is None else L
     if K_method not in ("lqr", "lmi"):
         raise InputError(f"K_method must be 'lqr' or 'lmi'; got {K_method!r}")
-    for name, val in (("state_decay", state_decay), ("observer_decay", observer_decay),
-                      ("max_observer_gain", max_observer_gain)):
+    for name, val in (
+        ("state_decay", state_decay),
+        ("observer_decay", observer_decay),
+        ("max_observer_gain", max_observer_gain),
+    ):
         if val is not None and not (np.isfinite(val) and val > 0):
             raise InputError(f"{name} must be a positive finite number; got {val}")
     Qm = None if Q is None else _spd(Q, "Q", n, definite=False)
@@ -238,7 +253,9 @@ def design(
     Km = None if K is None else as_matrix(K, "K", (m, n))
     Lm = None if L is None else as_matrix(L, "L", (nw, n))
     if Km is None and (K_method == "lqr" or state_decay is None) and (Qm is None or Rm is None):
-        raise InputError("give the LQR weights Q and R (or a gain K, or K_method='lmi' with state_decay)")
+        raise InputError(
+            "give the LQR weights Q and R (or a gain K, or K_method='lmi' with state_decay)"
+        )
 
     # Assumptions 2 and 3, before any work.
     checks = [check_stabilizable(plant), check_matching(plant, raise_error=not allow_mismatch)]
@@ -273,7 +290,9 @@ def design(
             stats.append(st)
             K_method_used, P = "lmi", None
             if _max_real(plant.A + plant.B @ Km) >= 0:
-                raise InfeasibleError("the state-feedback LMI returned a K that does not stabilize A + B K")
+                raise InfeasibleError(
+                    "the state-feedback LMI returned a K that does not stabilize A + B K"
+                )
 
     # Step 2: L with -L Bw Hurwitz.
     if Lm is not None:

@@ -56,7 +56,9 @@ def _finite(value: float, name: str, *, positive: bool = False) -> float:
     except (TypeError, ValueError):
         raise InputError(f"{name} must be a number; got {value!r}") from None
     if not math.isfinite(v) or (positive and v <= 0):
-        raise InputError(f"{name} must be {'positive and ' if positive else ''}finite; got {value!r}")
+        raise InputError(
+            f"{name} must be {'positive and ' if positive else ''}finite; got {value!r}"
+        )
     return v
 
 
@@ -234,7 +236,9 @@ class Samples:
         if _is_symbolic(t):
             tc = _clip(t, float(self.t[0]), float(self.t[-1]), ca)
             tg = ca.DM(self.t)
-            return ca.vertcat(*[ca.pw_lin(tc, tg, ca.DM(self.values[:, j])) for j in range(self.nw)])
+            return ca.vertcat(
+                *[ca.pw_lin(tc, tg, ca.DM(self.values[:, j])) for j in range(self.nw)]
+            )
         tt = np.asarray(t, dtype=np.float64)
         out = np.stack([np.interp(tt, self.t, self.values[:, j]) for j in range(self.nw)], axis=-1)
         return out
@@ -261,7 +265,9 @@ class Function_:
         tt = np.asarray(t, dtype=np.float64)
         if tt.ndim == 0:
             return np.atleast_1d(np.asarray(self.fun(float(tt)), dtype=np.float64))
-        return np.stack([np.atleast_1d(np.asarray(self.fun(float(s)), dtype=np.float64)) for s in tt])
+        return np.stack(
+            [np.atleast_1d(np.asarray(self.fun(float(s)), dtype=np.float64)) for s in tt]
+        )
 
     def describe(self) -> str:
         return self.label
@@ -283,9 +289,13 @@ def as_disturbance(w: Any, nw: int) -> AnyDisturbance:
         try:
             val = ca.vertcat(out(ca.SX.sym("t")))
         except Exception as exc:
-            raise InputError(f"the disturbance callable must accept a CasADi symbol: {exc}") from None
+            raise InputError(
+                f"the disturbance callable must accept a CasADi symbol: {exc}"
+            ) from None
         if val.shape != (nw, 1):
-            raise InputError(f"the disturbance callable returns {val.shape[0]} values; the plant has nw = {nw}")
+            raise InputError(
+                f"the disturbance callable returns {val.shape[0]} values; the plant has nw = {nw}"
+            )
     elif isinstance(w, tuple) and len(w) == 2:
         out = Samples(np.asarray(w[0]), np.asarray(w[1]))
     else:
@@ -301,8 +311,9 @@ def as_disturbance(w: Any, nw: int) -> AnyDisturbance:
     return out
 
 
-def crosswind(plant: Any, v_w: float, *, rise: float = 0.0, t0: float = 0.0,
-              gust: float | None = None) -> Disturbance:
+def crosswind(
+    plant: Any, v_w: float, *, rise: float = 0.0, t0: float = 0.0, gust: float | None = None
+) -> Disturbance:
     """The crosswind of the paper's sec. 5.2 for a plant of a model with a ``crosswind`` function.
 
     The wind of speed ``v_w`` [m/s] gives w = F_w / (m v), F_w = 1/2 rho CF Ac v_w^2 at the plant's
@@ -312,8 +323,10 @@ def crosswind(plant: Any, v_w: float, *, rise: float = 0.0, t0: float = 0.0,
     """
     model = getattr(plant, "model", None)
     fun = getattr(getattr(model, "module", None), "crosswind", None)
-    if fun is None:
-        raise InputError("the crosswind disturbance needs a model with a crosswind(v_w, p) function (e.g. four_wheel_steering)")
+    if model is None or fun is None:
+        raise InputError(
+            "the crosswind disturbance needs a model with a crosswind(v_w, p) function (e.g. four_wheel_steering)"
+        )
     v_w = _finite(v_w, "wind speed v_w")
     params = model.module.Parameters(**plant.parameters)
     amp = np.atleast_1d(np.asarray(fun(v_w, params), dtype=np.float64))
@@ -339,7 +352,9 @@ def parse_disturbance(spec: str, plant: Any) -> AnyDisturbance:
         except (OSError, ValueError) as exc:
             raise InputError(f"cannot read disturbance samples from {rest!r}: {exc}") from None
         if data.shape[1] != nw + 1:
-            raise InputError(f"sample file {rest!r} needs {nw + 1} columns (t, w1..w{nw}); got {data.shape[1]}")
+            raise InputError(
+                f"sample file {rest!r} needs {nw + 1} columns (t, w1..w{nw}); got {data.shape[1]}"
+            )
         return Samples(data[:, 0], data[:, 1:], label=f"samples {rest}")
     args: dict[str, float] = {}
     positional: list[float] = []
@@ -358,7 +373,9 @@ def parse_disturbance(spec: str, plant: Any) -> AnyDisturbance:
     def take(*allowed: str) -> dict[str, float]:
         unknown = sorted(set(args) - set(allowed))
         if unknown:
-            raise InputError(f"disturbance {kind!r} does not take {', '.join(unknown)}; it takes {', '.join(allowed)}")
+            raise InputError(
+                f"disturbance {kind!r} does not take {', '.join(unknown)}; it takes {', '.join(allowed)}"
+            )
         return args
 
     amp = np.full(nw, args.get("amp", 1.0))
@@ -367,22 +384,35 @@ def parse_disturbance(spec: str, plant: Any) -> AnyDisturbance:
         return Constant(amp, label=f"constant {amp[0]:g}")
     if kind == "step":
         a = take("amp", "t0", "rise")
-        return SmoothStep(amp, t0=a.get("t0", 0.0), rise=a.get("rise", 1.0), label=f"smooth step {amp[0]:g}")
+        return SmoothStep(
+            amp, t0=a.get("t0", 0.0), rise=a.get("rise", 1.0), label=f"smooth step {amp[0]:g}"
+        )
     if kind == "ramp":
         a = take("slope", "t0", "t1", "amp")
         slope = np.full(nw, a.get("slope", a.get("amp", 1.0)))
-        return Ramp(slope, t0=a.get("t0", 0.0), t1=a.get("t1", math.inf), label=f"ramp {slope[0]:g}/s")
+        return Ramp(
+            slope, t0=a.get("t0", 0.0), t1=a.get("t1", math.inf), label=f"ramp {slope[0]:g}/s"
+        )
     if kind in ("sin", "sinusoid"):
         a = take("amp", "omega", "phase")
-        return Sinusoid(amp, omega=a.get("omega", 1.0), phase=a.get("phase", 0.0), label=f"sinusoid {amp[0]:g}")
+        return Sinusoid(
+            amp, omega=a.get("omega", 1.0), phase=a.get("phase", 0.0), label=f"sinusoid {amp[0]:g}"
+        )
     if kind == "gust":
         a = take("amp", "t0", "duration")
-        return Gust(amp, t0=a.get("t0", 0.0), duration=a.get("duration", 1.0), label=f"1-cos gust {amp[0]:g}")
+        return Gust(
+            amp,
+            t0=a.get("t0", 0.0),
+            duration=a.get("duration", 1.0),
+            label=f"1-cos gust {amp[0]:g}",
+        )
     if kind == "crosswind":
         a = take("vw", "rise", "t0", "gust")
         if "vw" not in a:
             raise InputError("disturbance 'crosswind' needs the wind speed: crosswind:vw=10")
-        return crosswind(plant, a["vw"], rise=a.get("rise", 0.0), t0=a.get("t0", 0.0), gust=a.get("gust"))
+        return crosswind(
+            plant, a["vw"], rise=a.get("rise", 0.0), t0=a.get("t0", 0.0), gust=a.get("gust")
+        )
     raise InputError(
         f"unknown disturbance kind {kind!r}; use constant, step, ramp, sin, gust, crosswind or samples"
     )

@@ -32,7 +32,12 @@ __all__ = [
 Array = NDArray[np.float64]
 
 #: Clarabel settings used for every solve (its defaults, written out so reports can show them).
-CLARABEL_SETTINGS: dict[str, Any] = {"tol_gap_abs": 1e-8, "tol_gap_rel": 1e-8, "tol_feas": 1e-8, "max_iter": 200}
+CLARABEL_SETTINGS: dict[str, Any] = {
+    "tol_gap_abs": 1e-8,
+    "tol_gap_rel": 1e-8,
+    "tol_feas": 1e-8,
+    "max_iter": 200,
+}
 
 #: Relative strictness margin of every LMI: "<< 0" is solved as "<< -DELTA * scale * I".
 DELTA = 1e-6
@@ -48,8 +53,12 @@ class SolveStats:
     solve_time: float
 
     def as_dict(self) -> dict[str, Any]:
-        return {"what": self.what, "status": self.status, "iterations": self.iterations,
-                "solve_time_s": self.solve_time}
+        return {
+            "what": self.what,
+            "status": self.status,
+            "iterations": self.iterations,
+            "solve_time_s": self.solve_time,
+        }
 
 
 def solve(problem: cp.Problem, what: str) -> SolveStats:
@@ -70,8 +79,12 @@ def solve(problem: cp.Problem, what: str) -> SolveStats:
     except cp.error.SolverError as exc:
         status = f"solver_error ({exc})"
     stats = problem.solver_stats
-    out = SolveStats(what, status, int(getattr(stats, "num_iters", 0) or 0),
-                     float(getattr(stats, "solve_time", 0.0) or 0.0))
+    out = SolveStats(
+        what,
+        status,
+        int(getattr(stats, "num_iters", 0) or 0),
+        float(getattr(stats, "solve_time", 0.0) or 0.0),
+    )
     if status == cp.OPTIMAL:
         return out
     if status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
@@ -118,7 +131,9 @@ class DecayLMI:
         return 0.5 * (P + P.T), stats
 
 
-def observer_gain_lmi(Bw: Array, decay: float, max_norm: float | None = None) -> tuple[Array, SolveStats]:
+def observer_gain_lmi(
+    Bw: Array, decay: float, max_norm: float | None = None
+) -> tuple[Array, SolveStats]:
     """Observer gain L with -L Bw Hurwitz at decay rate ``decay`` and ||L|| as small as possible.
 
     With P = P' >= I (nw x nw) and Z = P L: (-L Bw)'P + P(-L Bw) <= -2 decay P reads
@@ -136,10 +151,13 @@ def observer_gain_lmi(Bw: Array, decay: float, max_norm: float | None = None) ->
     if max_norm is not None:
         cons.append(norm <= max_norm)
     prob = cp.Problem(cp.Minimize(norm), cons)
-    stats = solve(prob, f"observer-gain LMI (decay {decay:g}" + (f", ||L|| <= {max_norm:g})" if max_norm else ")"))
+    stats = solve(
+        prob,
+        f"observer-gain LMI (decay {decay:g}" + (f", ||L|| <= {max_norm:g})" if max_norm else ")"),
+    )
     Pv = np.asarray(P.value, dtype=np.float64)
     L = np.linalg.solve(0.5 * (Pv + Pv.T), np.asarray(Z.value, dtype=np.float64))
-    return L, stats
+    return np.asarray(L, dtype=np.float64), stats
 
 
 def state_feedback_lmi(A: Array, B: Array, decay: float) -> tuple[Array, SolveStats]:
@@ -163,7 +181,7 @@ def state_feedback_lmi(A: Array, B: Array, decay: float) -> tuple[Array, SolveSt
     stats = solve(prob, f"state-feedback LMI (decay {decay:g})")
     Xv = np.asarray(X.value, dtype=np.float64)
     K = np.linalg.solve(0.5 * (Xv + Xv.T), np.asarray(Y.value, dtype=np.float64).T).T
-    return K, stats
+    return np.asarray(K, dtype=np.float64), stats
 
 
 @dataclass

@@ -56,14 +56,14 @@ def as_matrix(value: ArrayLike, name: str, shape: tuple[int | None, int | None])
         raise InputError(f"{name} must be a 2-D matrix; got an array of shape {arr.shape}")
     want = tuple("any" if s is None else s for s in shape)
     if any(s is not None and s != g for s, g in zip(shape, arr.shape, strict=True)):
-        raise InputError(
-            f"{name} has shape {arr.shape}; expected ({want[0]}, {want[1]})"
-        )
+        raise InputError(f"{name} has shape {arr.shape}; expected ({want[0]}, {want[1]})")
     if arr.size == 0:
         raise InputError(f"{name} is empty (shape {arr.shape})")
     if not np.all(np.isfinite(arr)):
         bad = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
-        raise InputError(f"{name} has a non-finite entry {arr[bad]} at index {bad}; give finite numbers")
+        raise InputError(
+            f"{name} has a non-finite entry {arr[bad]} at index {bad}; give finite numbers"
+        )
     return arr
 
 
@@ -189,7 +189,9 @@ def check_stabilizable(plant: LinearPlant, *, raise_error: bool = True) -> Assum
             f"eigenvalue {_fmt_vec(np.array([s]))[1:-1]} of A: smallest relative singular value of "
             f"[A - sI, B] is {worst:.3g} (tolerance {RANK_RTOL:g}); left eigenvector {_fmt_vec(left)}"
         )
-    check = AssumptionCheck("Assumption 2 (stabilizable, PBH)", holds, float(value), RANK_RTOL, detail)
+    check = AssumptionCheck(
+        "Assumption 2 (stabilizable, PBH)", holds, float(value), RANK_RTOL, detail
+    )
     if raise_error and not holds:
         assert worst_mode is not None
         raise AssumptionError(
@@ -207,7 +209,7 @@ def matching_gain(plant: LinearPlant) -> tuple[Array, float]:
     Returns the minimum-norm least-squares solution Kw = -B^+ Bw (step 1 of the design procedure,
     matching condition (2) of Theorem 2); the residual is 0 up to rounding when Assumption 3 holds.
     """
-    Kw = -np.linalg.lstsq(plant.B, plant.Bw, rcond=None)[0]
+    Kw = np.asarray(-np.linalg.lstsq(plant.B, plant.Bw, rcond=None)[0], dtype=np.float64)
     norm_bw = float(np.linalg.norm(plant.Bw, 2))
     residual = float(np.linalg.norm(plant.B @ Kw + plant.Bw, 2)) / norm_bw
     return Kw, residual
@@ -235,7 +237,9 @@ def check_matching(plant: LinearPlant, *, raise_error: bool = True) -> Assumptio
         f"relative residual ||B Kw + Bw|| / ||Bw|| = {residual:.3g} of the least-squares Kw "
         f"(tolerance {MATCH_RTOL:g})"
     )
-    check = AssumptionCheck("Assumption 3 (matching, R(Bw) in R(B))", holds, residual, MATCH_RTOL, detail)
+    check = AssumptionCheck(
+        "Assumption 3 (matching, R(Bw) in R(B))", holds, residual, MATCH_RTOL, detail
+    )
     if raise_error and not holds:
         raise AssumptionError(
             f"the disturbance is not matched (Assumption 3 fails): no Kw gives B Kw + Bw = 0, the "

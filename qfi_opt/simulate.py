@@ -106,29 +106,45 @@ class Trajectory:
         state_env_ratio = float(np.max(x_norm / (envx + x_slack)))
         if transient is None:
             close = envx <= 1.01 * c.state_bound
-            transient = float(self.t[np.argmax(close)]) if c.state_bound > 0 and close.any() else math.inf
+            transient = (
+                float(self.t[np.argmax(close)]) if c.state_bound > 0 and close.any() else math.inf
+            )
         late = self.t >= transient
-        state_ratio = float(np.max(x_norm[late]) / (c.state_bound + x_slack)) if late.any() else math.nan
+        state_ratio = (
+            float(np.max(x_norm[late]) / (c.state_bound + x_slack)) if late.any() else math.nan
+        )
         reasons = []
         if not self.compensate:
             reasons.append("baseline loop u = K x: the certificate is about the QFI law")
         if alpha_used is None:
             reasons.append("the disturbance's alpha is unknown")
         elif alpha_used > c.alpha * (1 + 1e-12):
-            reasons.append(f"the disturbance's alpha {alpha_used:.4g} exceeds the certified {c.alpha:.4g}")
+            reasons.append(
+                f"the disturbance's alpha {alpha_used:.4g} exceeds the certified {c.alpha:.4g}"
+            )
         if error_ratio > 1.0:
             reasons.append(f"||e|| leaves the envelope of eq. (8) (ratio {error_ratio:.4g})")
         if state_env_ratio > 1.0:
             reasons.append(f"||x|| leaves the state envelope (ratio {state_env_ratio:.4g})")
         if state_ratio > 1.0:
-            reasons.append(f"||x|| exceeds the state bound after t = {transient:.3g} s (ratio {state_ratio:.4g})")
+            reasons.append(
+                f"||x|| exceeds the state bound after t = {transient:.3g} s (ratio {state_ratio:.4g})"
+            )
         return EnvelopeCheck(
-            error_ratio, state_ratio, state_env_ratio, float(transient), alpha_used, c.alpha,
-            not reasons, "; ".join(reasons) or "inside every certified bound",
+            error_ratio,
+            state_ratio,
+            state_env_ratio,
+            float(transient),
+            alpha_used,
+            c.alpha,
+            not reasons,
+            "; ".join(reasons) or "inside every certified bound",
         )
 
 
-def _closed_loop_rhs(d: Design, dist: AnyDisturbance, compensate: bool) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+def _closed_loop_rhs(
+    d: Design, dist: AnyDisturbance, compensate: bool
+) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
     """CasADi expressions z' = g(z, t) of plant + observer (2) + law (3), z = [x; p]."""
     plant = d.plant
     n, nw = plant.n, plant.nw
@@ -195,7 +211,7 @@ def simulate(
         raise InputError(f"t_final must be a positive number of seconds; got {t_final}")
     if not (math.isfinite(dt) and 0 < dt <= t_final):
         raise InputError(f"dt must be positive and at most t_final; got {dt}")
-    steps = int(round(t_final / dt))
+    steps = round(t_final / dt)
     if steps > 10_000_000:
         raise InputError(f"t_final / dt = {steps} output samples is too many; use a larger dt")
     dist = as_disturbance(w, nw)
@@ -206,9 +222,13 @@ def simulate(
         # a step no longer than the output interval, so no feature of w(t) is stepped over
         opts = {"abstol": atol, "reltol": rtol, "max_num_steps": 100000, "max_step_size": dt}
     try:
-        integ = ca.integrator("closed_loop", plugin, {"x": z, "t": t, "ode": rhs}, 0.0, tgrid[1:], opts)
+        integ = ca.integrator(
+            "closed_loop", plugin, {"x": z, "t": t, "ode": rhs}, 0.0, tgrid[1:], opts
+        )
     except RuntimeError as exc:
-        raise InputError(f"cannot build a {plugin!r} integrator: {str(exc).splitlines()[-1]}") from None
+        raise InputError(
+            f"cannot build a {plugin!r} integrator: {str(exc).splitlines()[-1]}"
+        ) from None
     z0 = np.concatenate([x0v, wh0 - design.L @ x0v])  # p(0) = w_hat(0) - L x(0)
     try:
         zf = np.array(integ(x0=z0)["xf"], dtype=np.float64)
@@ -216,9 +236,9 @@ def simulate(
         raise SolverError(f"the integrator failed: {str(exc).splitlines()[-1]}") from None
     Z = np.hstack([z0[:, None], zf]).T
     out_fun = ca.Function("outs", [z, t], [outs]).map(tgrid.size)
-    O = np.array(out_fun(Z.T, tgrid[None, :]), dtype=np.float64).T
+    outputs = np.array(out_fun(Z.T, tgrid[None, :]), dtype=np.float64).T
     m = plant.m
-    u, w_hat, wv = O[:, :m], O[:, m : m + nw], O[:, m + nw :]
+    u, w_hat, wv = outputs[:, :m], outputs[:, m : m + nw], outputs[:, m + nw :]
     return Trajectory(
         t=tgrid,
         x=Z[:, :n],

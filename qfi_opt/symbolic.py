@@ -118,7 +118,9 @@ class ParameterInfo:
 def _signals(module: ModuleType, attr: str) -> tuple[Signal, ...]:
     raw = getattr(module, attr, None)
     if raw is None:
-        raise ModelError(f"model {module.__name__!r} does not define {attr} (a tuple of signal names)")
+        raise ModelError(
+            f"model {module.__name__!r} does not define {attr} (a tuple of signal names)"
+        )
     out = []
     for item in raw:
         if isinstance(item, Signal):
@@ -126,7 +128,9 @@ def _signals(module: ModuleType, attr: str) -> tuple[Signal, ...]:
         elif isinstance(item, str):
             out.append(Signal(item))
         else:
-            raise ModelError(f"{attr} of model {module.__name__!r} must hold names or Signal, got {item!r}")
+            raise ModelError(
+                f"{attr} of model {module.__name__!r} must hold names or Signal, got {item!r}"
+            )
     if not out:
         raise ModelError(f"{attr} of model {module.__name__!r} is empty")
     return tuple(out)
@@ -291,7 +295,7 @@ class SymbolicPlant:
 
     def _evaluate(self, P: Array) -> tuple[Array, Array, Array]:
         N = P.shape[1]
-        n, m, nw = self.n, self.m, self.nw
+        n = self.n
         fun = self.jacobians
         if N > 1:
             fun = self._maps.get(N) or self._maps.setdefault(N, self.jacobians.map(N))
@@ -307,7 +311,12 @@ class SymbolicPlant:
                     f"model {self.name!r} gives a non-finite {name} at parameters "
                     f"{self._describe(P[:, k])}; check the parameter values"
                 )
-        scale = 1.0 + np.abs(A).max(axis=(1, 2)) + np.abs(B).max(axis=(1, 2)) + np.abs(Bw).max(axis=(1, 2))
+        scale = (
+            1.0
+            + np.abs(A).max(axis=(1, 2))
+            + np.abs(B).max(axis=(1, 2))
+            + np.abs(Bw).max(axis=(1, 2))
+        )
         off = np.abs(f0).max(axis=1) > EQUILIBRIUM_TOL * scale
         if off.any():
             k = int(np.argmax(off))
@@ -342,9 +351,13 @@ def _build(
     try:
         rhs = ca.vertcat(module.f(x, u, w, sym_params))
     except Exception as exc:
-        raise ModelError(f"f(x, u, w, p) of model {name!r} failed on CasADi symbols: {exc}") from None
+        raise ModelError(
+            f"f(x, u, w, p) of model {name!r} failed on CasADi symbols: {exc}"
+        ) from None
     if rhs.shape != (n, 1):
-        raise ModelError(f"f of model {name!r} returns shape {rhs.shape}; expected ({n}, 1) for {n} states")
+        raise ModelError(
+            f"f of model {name!r} returns shape {rhs.shape}; expected ({n}, 1) for {n} states"
+        )
     f = ca.Function("f", [x, u, w, p], [rhs], ["x", "u", "w", "p"], ["xdot"])
     jac_exprs = [rhs, ca.jacobian(rhs, x), ca.jacobian(rhs, u), ca.jacobian(rhs, w)]
     at0 = ca.substitute(jac_exprs, [x, u, w], [ca.SX.zeros(n), ca.SX.zeros(m), ca.SX.zeros(nw)])
@@ -393,7 +406,9 @@ def _models_package() -> ModuleType:
 def builtin_models() -> list[str]:
     """Names of the models shipped with qfi_opt."""
     package = _models_package()
-    return sorted(m.name for m in pkgutil.iter_modules(package.__path__) if not m.name.startswith("_"))
+    return sorted(
+        m.name for m in pkgutil.iter_modules(package.__path__) if not m.name.startswith("_")
+    )
 
 
 def _sha256(path: Path) -> str:
@@ -414,7 +429,9 @@ def _load_python_file(path: Path) -> ModuleType:
         spec.loader.exec_module(module)
     except Exception as exc:
         del sys.modules[mod_name]
-        raise ModelError(f"model file {path} failed to import: {type(exc).__name__}: {exc}") from None
+        raise ModelError(
+            f"model file {path} failed to import: {type(exc).__name__}: {exc}"
+        ) from None
     return module
 
 
@@ -426,7 +443,9 @@ def _read_plant_file(path: Path) -> dict[str, Any]:
         else:
             data = tomllib.loads(text.decode("utf-8"))
     except (ValueError, UnicodeDecodeError) as exc:
-        raise InputError(f"plant file {path} is not valid {path.suffix[1:].upper()}: {exc}") from None
+        raise InputError(
+            f"plant file {path} is not valid {path.suffix[1:].upper()}: {exc}"
+        ) from None
     if not isinstance(data, dict):
         raise InputError(f"plant file {path} must hold an object with keys A, B, Bw")
     missing = [k for k in ("A", "B", "Bw") if k not in data]
@@ -434,7 +453,9 @@ def _read_plant_file(path: Path) -> dict[str, Any]:
         raise InputError(f"plant file {path} lacks {', '.join(missing)}; it needs A, B and Bw")
     unknown = sorted(set(data) - {"A", "B", "Bw", "Q", "R", "K", "L", "name"})
     if unknown:
-        raise InputError(f"plant file {path} has unknown keys {unknown}; allowed: A, B, Bw, Q, R, K, L, name")
+        raise InputError(
+            f"plant file {path} has unknown keys {unknown}; allowed: A, B, Bw, Q, R, K, L, name"
+        )
     return data
 
 

@@ -122,7 +122,9 @@ def _cholesky_succeeds(T: Array) -> NDArray[np.bool_]:
         rjj = np.sqrt(np.where(good, d, 1.0))
         R[..., j, j] = rjj
         if j + 1 < n:
-            s = T[..., j, j + 1 :] - np.einsum("...k,...kl->...l", R[..., :j, j], R[..., :j, j + 1 :])
+            s = T[..., j, j + 1 :] - np.einsum(
+                "...k,...kl->...l", R[..., :j, j], R[..., :j, j + 1 :]
+            )
             R[..., j, j + 1 :] = s / rjj[..., None]
     return ok
 
@@ -148,7 +150,9 @@ def _split(S: Enclosure | ArrayLike) -> tuple[Array, Array]:
     return e.mid, _up(r, 8)
 
 
-def is_positive_definite(S: Enclosure | ArrayLike, margin: float | ArrayLike = 0.0) -> NDArray[np.bool_]:
+def is_positive_definite(
+    S: Enclosure | ArrayLike, margin: float | ArrayLike = 0.0
+) -> NDArray[np.bool_]:
     """True only where every symmetric matrix in S has lambda_min > margin (proven)."""
     mid, r = _split(S)
     sigma = np.broadcast_to(np.asarray(margin, dtype=np.float64), r.shape) + r
