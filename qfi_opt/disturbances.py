@@ -44,7 +44,10 @@ def _is_symbolic(t: Any) -> bool:
 
 
 def _vector(value: ArrayLike, name: str) -> Array:
-    arr = np.atleast_1d(np.asarray(value, dtype=np.float64))
+    try:
+        arr = np.atleast_1d(np.asarray(value, dtype=np.float64))
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a finite number or vector; got {value!r}") from None
     if arr.ndim != 1 or not np.all(np.isfinite(arr)):
         raise InputError(f"{name} must be a finite number or vector; got {value!r}")
     return arr
@@ -261,7 +264,8 @@ class Function_:
 
     def __call__(self, t: Any) -> Any:
         if _is_symbolic(t):
-            return ca.vertcat(self.fun(t))
+            val = self.fun(t)
+            return ca.vertcat(*val) if isinstance(val, list | tuple) else ca.vertcat(val)
         tt = np.asarray(t, dtype=np.float64)
         if tt.ndim == 0:
             return np.atleast_1d(np.asarray(self.fun(float(tt)), dtype=np.float64))
@@ -296,6 +300,22 @@ def as_disturbance(w: Any, nw: int) -> AnyDisturbance:
             raise InputError(
                 f"the disturbance callable returns {val.shape[0]} values; the plant has nw = {nw}"
             )
+        # a callable built from math/numpy functions may "accept" a symbol and return nan
+        # (float(symbol) is nan in CasADi): its symbolic value must equal its numeric one
+        tsym = ca.SX.sym("t")
+        sym_fun = ca.Function("w", [tsym], [ca.vertcat(out(tsym))])
+        for s in (0.0, 1.0):
+            try:
+                num = np.ravel(out(s))
+            except Exception as exc:
+                raise InputError(f"the disturbance callable fails at t = {s:g}: {exc}") from None
+            sym = np.ravel(np.array(sym_fun(s), dtype=np.float64))
+            if not (np.all(np.isfinite(sym)) and np.allclose(sym, num, rtol=1e-9, atol=1e-12)):
+                raise InputError(
+                    f"the disturbance callable gives {sym.tolist()} on a CasADi symbol but "
+                    f"{num.tolist()} on the number t = {s:g}; write it with casadi functions "
+                    f"(ca.sin, ca.if_else, ...), not math or numpy ones"
+                )
     elif isinstance(w, tuple) and len(w) == 2:
         out = Samples(np.asarray(w[0]), np.asarray(w[1]))
     else:
@@ -328,6 +348,14 @@ def crosswind(
             "the crosswind disturbance needs a model with a crosswind(v_w, p) function (e.g. four_wheel_steering)"
         )
     v_w = _finite(v_w, "wind speed v_w")
+    rise = _finite(rise, "rise")
+    if rise < 0:
+        raise InputError(f"crosswind rise time must be >= 0; got {rise:g}")
+    if gust is None and rise == 0 and _finite(t0, "t0") != 0:
+        raise InputError(
+            "a crosswind that starts at t0 > 0 needs rise > 0 or a gust duration (a sudden "
+            "step has no finite alpha); e.g. crosswind:vw=10,t0=1,rise=0.5"
+        )
     params = model.module.Parameters(**plant.parameters)
     amp = np.atleast_1d(np.asarray(fun(v_w, params), dtype=np.float64))
     label = f"crosswind {v_w:g} m/s"

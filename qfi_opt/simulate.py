@@ -187,7 +187,8 @@ def simulate(
     x0 : (n,) array
     w : number, (nw,) array, callable of t, (times, samples) pair or a qfi_opt.disturbances object
     t_final, dt : float
-        Output grid 0, dt, ..., t_final (t_final is included).
+        Output grid 0, dt, 2 dt, ..., t_final (t_final is included; the last interval is
+        shorter when dt does not divide t_final).
     w_hat0 : (nw,) array, optional
         Initial estimate; default 0 (so e(0) = -w(0)).
     compensate : bool
@@ -211,11 +212,15 @@ def simulate(
         raise InputError(f"t_final must be a positive number of seconds; got {t_final}")
     if not (math.isfinite(dt) and 0 < dt <= t_final):
         raise InputError(f"dt must be positive and at most t_final; got {dt}")
-    steps = round(t_final / dt)
+    steps = math.floor(t_final / dt * (1.0 + 1e-12))  # whole output intervals of length dt
     if steps > 10_000_000:
         raise InputError(f"t_final / dt = {steps} output samples is too many; use a larger dt")
     dist = as_disturbance(w, nw)
     tgrid = np.linspace(0.0, steps * dt, steps + 1)
+    if t_final - tgrid[-1] > 1e-9 * dt:
+        tgrid = np.append(tgrid, t_final)  # a shorter last interval: t_final is on the grid
+    else:
+        tgrid[-1] = t_final
     z, t, rhs, outs = _closed_loop_rhs(design, dist, compensate)
     opts: dict[str, Any] = {}
     if plugin in ("cvodes", "idas"):

@@ -349,7 +349,9 @@ def _build(
     p = ca.SX.sym("p", len(infos))
     sym_params = module.Parameters(**{q.name: p[i] for i, q in enumerate(infos)})
     try:
-        rhs = ca.vertcat(module.f(x, u, w, sym_params))
+        out = module.f(x, u, w, sym_params)
+        # a list or tuple of scalar expressions is as good as a column
+        rhs = ca.vertcat(*out) if isinstance(out, list | tuple) else ca.vertcat(out)
     except Exception as exc:
         raise ModelError(
             f"f(x, u, w, p) of model {name!r} failed on CasADi symbols: {exc}"
