@@ -62,9 +62,13 @@ def atomic_dir(target: str | Path, *, force: bool = False) -> Iterator[Path]:
     """
     target = check_target(target, force=force)
     parent = target.resolve().parent
+    created = [p for p in (parent, *parent.parents) if not p.exists()]
     try:
         parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=parent))
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o777 & ~mask)  # a normal folder, not mkdtemp's private 0700
     except OSError as exc:
         raise InputError(f"cannot create output folder {target}: {exc.strerror}") from None
     try:
@@ -78,4 +82,9 @@ def atomic_dir(target: str | Path, *, force: bool = False) -> Iterator[Path]:
             os.replace(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        for folder in created:  # parents this call made, innermost first
+            try:
+                folder.rmdir()
+            except OSError:
+                break
         raise

@@ -28,6 +28,8 @@ Array = NDArray[np.float64]
 #: Default integrator tolerances (CVODES); tight so that the simulation checks the bounds, not
 #: the integrator.
 RTOL = 1e-10
+#: Absolute tolerance relative to the size of the problem (max of ||x0||, ||w_hat0||, max ||w||
+#: on the output grid), so that tiny signals (the paper's crosswind: x ~ 1e-7) are resolved.
 ATOL = 1e-12
 #: Relative slack allowed when a simulated norm is compared with a proven bound (integration error).
 CHECK_RTOL = 1e-6
@@ -82,6 +84,7 @@ class Trajectory:
     compensate: bool
     design: Design
     disturbance: AnyDisturbance
+    atol: float = ATOL
 
     def check(self, certificate: Certificate, *, transient: float | None = None) -> EnvelopeCheck:
         """Compare with a certificate.
@@ -98,8 +101,8 @@ class Trajectory:
         alpha_used = getattr(self.disturbance, "alpha", None)
         e_norm = np.linalg.norm(self.e, axis=1)
         x_norm = np.linalg.norm(self.x, axis=1)
-        e_slack = CHECK_RTOL * float(np.max(e_norm)) + 100.0 * ATOL
-        x_slack = CHECK_RTOL * float(np.max(x_norm)) + 100.0 * ATOL
+        e_slack = CHECK_RTOL * float(np.max(e_norm)) + 100.0 * self.atol
+        x_slack = CHECK_RTOL * float(np.max(x_norm)) + 100.0 * self.atol
         env = c.error_envelope(self.t, float(e_norm[0]))
         error_ratio = float(np.max(e_norm / (env + e_slack)))
         envx = c.state_envelope(self.t, self.x[0], self.e[0])
@@ -177,7 +180,7 @@ def simulate(
     compensate: bool = True,
     plugin: str = "cvodes",
     rtol: float = RTOL,
-    atol: float = ATOL,
+    atol: float | None = None,
 ) -> Trajectory:
     """Simulate the plant with the QFI law (or the baseline u = K x) from x0 under w.
 
@@ -196,7 +199,8 @@ def simulate(
     plugin : str
         CasADi integrator plugin ("cvodes", "idas", "rk", "collocation", ...).
     rtol, atol : float
-        Integrator tolerances (used by cvodes and idas).
+        Integrator tolerances (used by cvodes and idas); by default ``atol`` is ATOL times the
+        size of the problem (max of ||x0||, ||w_hat0|| and max ||w|| on the output grid).
     """
     if not isinstance(design, Design):
         raise InputError(f"simulate needs a Design; got {type(design).__name__}")
@@ -222,6 +226,10 @@ def simulate(
     else:
         tgrid[-1] = t_final
     z, t, rhs, outs = _closed_loop_rhs(design, dist, compensate)
+    if atol is None:
+        w_scale = float(np.max(np.abs(np.asarray(dist(tgrid), dtype=np.float64)), initial=0.0))
+        scale = max(float(np.abs(x0v).max()), float(np.abs(wh0).max(initial=0.0)), w_scale)
+        atol = ATOL * (scale if scale > 0 else 1.0)
     opts: dict[str, Any] = {}
     if plugin in ("cvodes", "idas"):
         # a step no longer than the output interval, so no feature of w(t) is stepped over
@@ -254,4 +262,5 @@ def simulate(
         compensate=compensate,
         design=design,
         disturbance=dist,
+        atol=atol,
     )
