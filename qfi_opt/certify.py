@@ -2,18 +2,19 @@
 
 Every figure is re-derived from the returned matrices in float64 with proven rounding margins
 (:mod:`qfi_opt.verify`); a figure that does not verify is reported with ``verified = False``,
-never as proven.
+never as proven. Everything here works on stacks of plants (a sweep) as well as on one.
 
 * ``||exp(F t)|| <= M exp(beta t)`` (Theorem 1, F = -L Bw) is proven by a Lyapunov matrix P:
   P > 0 and F'P + PF <= 2 beta P give M = sqrt(lambda_max(P) / lambda_min(P)). P comes from the
-  decay-rate LMI with the smallest condition number for a fixed beta, and beta is searched to
-  make M / |beta| smallest. Then ``error_bound = alpha M / |beta|`` (eq. (9)), and the whole
-  envelope of eq. (8) is ``M e^{beta t} ||e(0)|| + alpha M / |beta| (1 - e^{beta t})``.
+  decay-rate LMI with the smallest condition number for a fixed beta (or P = I when that is
+  already optimal), and beta is searched to make M / |beta| smallest. Then
+  ``error_bound = alpha M / |beta|`` (eq. (9)), and the whole envelope of eq. (8) is
+  ``M e^{beta t} ||e(0)|| + alpha M / |beta| (1 - e^{beta t})``.
 * The state bound follows Theorem 2(b) for the closed loop (15):
   - "cascade": the paper's route (proof of Corollary 2): ||exp((A + BK) t)|| <= M0 e^{beta0 t}
     and x' = (A + BK) x + B Kw e give limsup ||x|| <= M0 ||B Kw|| / |beta0| * error_bound;
   - "ellipsoid": an invariant ellipsoid of (15) with ||dw/dt|| <= alpha (S-procedure LMI),
-    limsup ||x|| <= alpha sqrt(lambda_max(C Q C')), usually tighter.
+    limsup ||x|| <= alpha sqrt(lambda_max(Q_xx)), usually tighter.
   ``state_bound`` is the smallest verified one; ``state_bounds`` lists each.
 """
 
@@ -21,10 +22,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import NDArray
 
 from . import lmi
@@ -39,11 +39,24 @@ from .verify import (
     norm2_upper,
 )
 
-__all__ = ["Certificate", "DecayBound", "certify", "decay_bound"]
+__all__ = [
+    "Certificate",
+    "CertificateArrays",
+    "DecayBound",
+    "DecayBounds",
+    "certify",
+    "certify_arrays",
+    "decay_bound",
+    "decay_bounds",
+    "lyapunov_many",
+    "verify_decay",
+]
 
 Array = NDArray[np.float64]
+Search = Literal["full", "coarse", "none"]
 
 _UP = 1.0 + 2.0**-50  # rounds a positive float result upward by a few ulps
+_GOLD = (math.sqrt(5.0) - 1.0) / 2.0
 
 
 @dataclass(frozen=True)
@@ -65,7 +78,7 @@ class DecayBound:
     @property
     def ratio(self) -> float:
         """M / |beta|, the bound on the integral of ||exp(F t)||."""
-        return self.M / abs(self.beta) if self.beta < 0 else math.inf
+        return self.M / abs(self.beta) if self.verified and self.beta < 0 else math.inf
 
     def envelope(self, t: Array, z0: float = 1.0) -> Array:
         """M e^{beta t} z0."""
@@ -83,97 +96,404 @@ class DecayBound:
         }
 
 
-def _verify_decay(F: Enclosure, P: Array, method: str) -> DecayBound | None:
-    """The tightest (M, beta) that P proves for every F in the enclosure, or None."""
-    P = 0.5 * (P + P.T)
-    p_lo = float(min_eig_lower(P))
-    if not p_lo > 0:
-        return None
-    p_hi = float(max_eig_upper(P))
-    G = (F.T @ exact(P) + exact(P) @ F).sym()
-    try:
-        beta0 = float(scipy.linalg.eigh(G.mid, P, eigvals_only=True)[-1]) / 2.0
-    except (np.linalg.LinAlgError, ValueError):
-        return None
-    if not math.isfinite(beta0):
-        return None
-    slack = 1e-9 * abs(beta0) + 1e-12 * float(np.abs(G.mid).max()) / p_lo + 1e-300
+@dataclass(frozen=True)
+class DecayBounds:
+    """A stack of :class:`DecayBound` (arrays with the stack's length first)."""
+
+    M: Array
+    beta: Array
+    P: Array
+    margin: Array
+    p_min: Array
+    verified: NDArray[np.bool_]
+    method: tuple[str, ...]
+
+    @property
+    def ratio(self) -> Array:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(self.verified & (self.beta < 0), self.M / np.abs(self.beta), np.inf)
+
+    def at(self, k: int) -> DecayBound:
+        return DecayBound(
+            float(self.M[k]),
+            float(self.beta[k]),
+            self.P[k],
+            float(self.margin[k]),
+            float(self.p_min[k]),
+            bool(self.verified[k]),
+            self.method[k],
+        )
+
+    def better(self, other: DecayBounds) -> DecayBounds:
+        """Elementwise the one with the smaller proven M / |beta|."""
+        take = other.ratio < self.ratio
+
+        def pick(a: Any, b: Any) -> Any:
+            shape = (-1,) + (1,) * (np.ndim(a) - 1)
+            return np.where(take.reshape(shape), b, a)
+
+        return DecayBounds(
+            pick(self.M, other.M),
+            pick(self.beta, other.beta),
+            pick(self.P, other.P),
+            pick(self.margin, other.margin),
+            pick(self.p_min, other.p_min),
+            pick(self.verified, other.verified),
+            tuple(o if t else s for s, o, t in zip(self.method, other.method, take, strict=True)),
+        )
+
+    @staticmethod
+    def single(
+        M: float, beta: float, P: Array, margin: float, p_min: float, verified: bool, method: str
+    ) -> DecayBounds:
+        return DecayBounds(
+            np.array([M]),
+            np.array([beta]),
+            P[None],
+            np.array([margin]),
+            np.array([p_min]),
+            np.array([verified]),
+            (method,),
+        )
+
+
+def _estimate(F: Array, P: Array) -> tuple[Array, Array]:
+    """Float estimates of the (beta, M) that P proves for F: lambda_max(F'P + PF, P) / 2, sqrt(cond P)."""
+    with np.errstate(all="ignore"):
+        lam, V = np.linalg.eigh(0.5 * (P + P.transpose(0, 2, 1)))
+        ok = np.isfinite(lam).all(axis=-1) & (lam[..., 0] > 1e-300)
+        ok &= lam[..., 0] > 1e-15 * np.abs(lam[..., -1])
+        inv_sqrt = np.where(ok[..., None], 1.0 / np.sqrt(np.where(ok[..., None], lam, 1.0)), 0.0)
+        W = V * inv_sqrt[..., None, :]  # P^-1/2 = V diag(lam^-1/2) V'
+        S = W @ V.transpose(0, 2, 1)
+        G = F.transpose(0, 2, 1) @ P + P @ F
+        C = S @ G @ S
+        beta = np.linalg.eigvalsh(0.5 * (C + C.transpose(0, 2, 1)))[..., -1] / 2.0
+        M = np.sqrt(lam[..., -1] / np.where(ok, lam[..., 0], np.nan))
+    return np.where(ok, beta, np.nan), np.where(ok, M, np.nan)
+
+
+def verify_decay(F: Enclosure, P: Array, method: str = "") -> DecayBounds:
+    """The tightest (M, beta) each P proves for every F in the enclosure (stacks (N, n, n)).
+
+    beta is the float estimate lambda_max(F'P + PF, P) / 2 raised by a slack covering the
+    enclosure's radius and rounding, then proven: 2 beta P - F'P - PF > 0 and P > 0 by
+    :func:`qfi_opt.verify.min_eig_lower`.
+    """
+    P = 0.5 * (P + P.transpose(0, 2, 1))
+    N = P.shape[0]
+    p_lo = min_eig_lower(P)
+    p_hi = max_eig_upper(P)
+    Pe = exact(P)
+    G = (F.T @ Pe + Pe @ F).sym()
+    beta0, _ = _estimate(F.mid, P)
+    with np.errstate(all="ignore"):
+        grad = np.sqrt(np.square(G.rad).sum(axis=(1, 2))) + 1e-12 * np.abs(G.mid).max(axis=(1, 2))
+        slack = (
+            1e-9 * np.abs(beta0) + 1.5 * grad / (2.0 * np.where(p_lo > 0, p_lo, np.nan)) + 1e-300
+        )
+    beta = np.full(N, np.nan)
+    low = np.full(N, -np.inf)
+    todo = (p_lo > 0) & np.isfinite(beta0) & np.isfinite(slack)
     for _ in range(8):
-        beta = beta0 + slack
-        S = exact(P).scale(2.0 * beta) - G
-        low = float(min_eig_lower(S))
-        if low > 0:
-            M = math.sqrt(p_hi / p_lo) * _UP
-            return DecayBound(max(M, 1.0), beta, P, low / p_hi, p_lo, beta < 0, method)
-        slack *= 10.0
-    return None
+        if not todo.any():
+            break
+        idx = np.flatnonzero(todo)
+        b = beta0[idx] + slack[idx]
+        S = Enclosure(Pe.mid[idx], Pe.rad[idx]).scale(2.0 * b) - Enclosure(G.mid[idx], G.rad[idx])
+        lw = min_eig_lower(S)
+        good = lw > 0
+        beta[idx[good]], low[idx[good]] = b[good], lw[good]
+        todo[idx[good]] = False
+        slack[idx[~good]] *= 10.0
+    with np.errstate(all="ignore"):
+        M = np.maximum(np.sqrt(p_hi / p_lo) * _UP, 1.0)
+        verified = np.isfinite(beta) & (beta < 0) & (p_lo > 0) & np.isfinite(M)
+        margin = np.where(verified, low / p_hi, -np.inf)
+    return DecayBounds(
+        np.where(verified, M, np.inf),
+        np.where(np.isfinite(beta), beta, np.inf),
+        P,
+        margin,
+        p_lo,
+        verified,
+        (method,) * N,
+    )
+
+
+def _abscissa(F: Array) -> Array:
+    return np.linalg.eigvals(F).real.max(axis=-1)
+
+
+def lyapunov_many(F: Array) -> Array:
+    """P with F'P + PF = -I for each F of the stack (batched Kronecker solve); nan where singular."""
+    N, n, _ = F.shape
+    eye = np.eye(n)
+    Ft = F.transpose(0, 2, 1)
+    # column-major vec: (I kron F' + F' kron I) vec(P) = -vec(I)
+    op = (np.einsum("ij,nkl->nikjl", eye, Ft) + np.einsum("nij,kl->nikjl", Ft, eye)).reshape(
+        N, n * n, n * n
+    )
+    rhs = np.broadcast_to(-eye.reshape(n * n, 1), (N, n * n, 1))
+    with np.errstate(all="ignore"):
+        try:
+            P = np.linalg.solve(op, rhs).reshape(N, n, n).transpose(0, 2, 1)
+        except np.linalg.LinAlgError:
+            P = np.stack(
+                [np.linalg.lstsq(o, r, rcond=None)[0] for o, r in zip(op, rhs, strict=True)]
+            )
+            P = P.reshape(N, n, n).transpose(0, 2, 1)
+    return np.where(np.isfinite(P), 0.5 * (P + P.transpose(0, 2, 1)), np.nan)
+
+
+def decay_bounds(F: Enclosure, *, search: Search = "full") -> DecayBounds:
+    """(M, beta) with ||exp(F_k t)|| <= M_k e^{beta_k t}, M / |beta| as small as found, proven.
+
+    Candidates: P = I (proves M = 1 when the symmetric part of F is negative definite; optimal
+    when it proves beta = the spectral abscissa s), and the decay-rate LMI at beta = theta s for
+    theta in (0, 1). ``search``: "full" scans 8 values of theta and refines by golden section
+    (14 steps); "coarse" tries 4 values; "none" only P = I. The search ranks candidates by float
+    estimates; only the best ones are verified rigorously. Matrices that are not Hurwitz come back
+    with ``verified`` False.
+    """
+    N, n, _ = F.mid.shape
+    s = _abscissa(F.mid)
+    best = verify_decay(F, np.broadcast_to(np.eye(n), (N, n, n)).copy(), "identity")
+    need = (s < 0) & ~(best.verified & (best.ratio <= (1.0 + 1e-6) / np.abs(s)))
+    if not need.any():
+        return best
+    # the Lyapunov equation's P: a certificate even where the LMI solver struggles
+    P_lyap = lyapunov_many(F.mid)
+    good = np.isfinite(P_lyap).all(axis=(1, 2))
+    P_lyap[~good] = np.eye(n)
+    best = best.better(verify_decay(F, P_lyap, "Lyapunov equation"))
+    need = (s < 0) & ~(best.verified & (best.ratio <= (1.0 + 1e-6) / np.abs(s)))
+    if search == "none" or not need.any():
+        return best
+    idx = np.flatnonzero(need)
+    Fm = F.mid[idx]
+    sk = s[idx]
+    est_best = np.full(idx.size, np.inf)
+    P_best = np.broadcast_to(np.eye(n), (idx.size, n, n)).copy()
+
+    def value(theta: Array) -> Array:
+        res = lmi.decay_lmi(Fm, theta * sk)
+        P = res.values["P"]
+        beta, M = _estimate(Fm, P)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            r = np.where(res.ok & (beta < 0), M / np.abs(beta), np.inf)
+        r = np.where(np.isfinite(r), r, np.inf)
+        better = r < est_best
+        est_best[better] = r[better]
+        P_best[better] = P[better]
+        return r
+
+    grid = (
+        [0.05, 0.2, 0.4, 0.6, 0.75, 0.87, 0.95, 0.99]
+        if search == "full"
+        else [0.3, 0.6, 0.85, 0.97]
+    )
+    vals = np.array([value(np.full(idx.size, t)) for t in grid])
+    if search == "full":
+        k = np.argmin(vals, axis=0)
+        g = np.array(grid)
+        lo = np.where(k > 0, g[np.maximum(k - 1, 0)], 0.0)
+        hi = np.where(k + 1 < g.size, g[np.minimum(k + 1, g.size - 1)], 0.999)
+        a, b = hi - _GOLD * (hi - lo), lo + _GOLD * (hi - lo)
+        fa, fb = value(a), value(b)
+        for _ in range(14):  # golden section, one new point per step
+            left = fa < fb
+            hi = np.where(left, b, hi)
+            lo = np.where(left, lo, a)
+            new_a = np.where(left, hi - _GOLD * (hi - lo), b)
+            new_b = np.where(left, a, lo + _GOLD * (hi - lo))
+            probe = np.where(left, new_a, new_b)
+            fp = value(probe)
+            fa, fb = np.where(left, fp, fb), np.where(left, fa, fp)
+            a, b = new_a, new_b
+    cand = verify_decay(Enclosure(F.mid[idx], F.rad[idx]), P_best, "decay-rate LMI")
+    sub = DecayBounds(
+        best.M[idx],
+        best.beta[idx],
+        best.P[idx],
+        best.margin[idx],
+        best.p_min[idx],
+        best.verified[idx],
+        tuple(best.method[i] for i in idx),
+    ).better(cand)
+    M, beta, P = best.M.copy(), best.beta.copy(), best.P.copy()
+    margin, p_min, ver = best.margin.copy(), best.p_min.copy(), best.verified.copy()
+    methods = list(best.method)
+    M[idx], beta[idx], P[idx], margin[idx], p_min[idx], ver[idx] = (
+        sub.M,
+        sub.beta,
+        sub.P,
+        sub.margin,
+        sub.p_min,
+        sub.verified,
+    )
+    for j, i in enumerate(idx):
+        methods[i] = sub.method[j]
+    return DecayBounds(M, beta, P, margin, p_min, ver, tuple(methods))
 
 
 def decay_bound(F_enc: Enclosure, *, search: bool = True) -> DecayBound:
-    """(M, beta) with ||exp(F t)|| <= M e^{beta t}, M / |beta| as small as found, proven.
-
-    Candidates: P = I (proves M = 1 when the symmetric part of F is negative definite), and the
-    decay-rate LMI (:class:`qfi_opt.lmi.DecayLMI`) at beta = theta * s for theta in (0, 1), s the
-    spectral abscissa of F, by a coarse scan and a golden-section refinement of M / |beta|.
-    Raises InfeasibleError when F is not Hurwitz.
-    """
-    F = F_enc.mid
-    n = F.shape[0]
-    s = float(np.max(np.linalg.eigvals(F).real))
+    """One matrix: (M, beta) as in :func:`decay_bounds`; raises when F is not Hurwitz or nothing verifies."""
+    F = Enclosure(F_enc.mid[None], F_enc.rad[None])
+    s = float(_abscissa(F.mid)[0])
     if not s < 0:
         raise InfeasibleError(
             f"the matrix is not Hurwitz (spectral abscissa {s:.6g}); no (M, beta) exists"
         )
-    best = _verify_decay(F_enc, np.eye(n), "identity")
-    if best is not None and best.verified and best.ratio <= (1.0 + 1e-6) / abs(s):
-        return best  # M = 1 and beta = s: the smallest M / |beta| possible
-    if not search:
-        if best is None or not best.verified:
-            raise SolverError("P = I does not prove a decay rate and the LMI search is off")
-        return best
-    problem = lmi.DecayLMI(F)
-    cache: dict[float, float] = {}
-
-    def ratio(theta: float) -> float:
-        nonlocal best
-        if theta in cache:
-            return cache[theta]
-        try:
-            P, _ = problem.solve(theta * s)
-        except (InfeasibleError, SolverError):
-            cache[theta] = math.inf
-            return math.inf
-        cand = _verify_decay(F_enc, P, "decay-rate LMI")
-        r = cand.ratio if cand is not None and cand.verified else math.inf
-        if (
-            cand is not None
-            and cand.verified
-            and (best is None or not best.verified or r < best.ratio)
-        ):
-            best = cand
-        cache[theta] = r
-        return r
-
-    grid = [0.05, 0.2, 0.4, 0.6, 0.75, 0.87, 0.95, 0.99]
-    values = [ratio(t) for t in grid]
-    k = int(np.argmin(values))
-    if math.isfinite(values[k]):
-        lo = grid[k - 1] if k > 0 else 0.0
-        hi = grid[k + 1] if k + 1 < len(grid) else 0.999
-        g = (math.sqrt(5.0) - 1.0) / 2.0
-        a, b = hi - g * (hi - lo), lo + g * (hi - lo)
-        for _ in range(14):
-            if ratio(a) < ratio(b):
-                hi = b
-            else:
-                lo = a
-            a, b = hi - g * (hi - lo), lo + g * (hi - lo)
-    if best is None or not best.verified:
+    out = decay_bounds(F, search="full" if search else "none").at(0)
+    if not out.verified:
         raise SolverError(
             "no decay-rate certificate verified for a Hurwitz matrix (the LMI solutions failed the "
             "exact re-check); the plant may be badly scaled: rescale its states"
         )
-    return best
+    return out
+
+
+@dataclass(frozen=True)
+class Ellipsoids:
+    """Invariant ellipsoids of (15) per unit alpha: proven limsup ||x|| (``gain``), Q and rate."""
+
+    gain: Array
+    Q: Array
+    rate: Array
+
+
+def ellipsoid_bounds(
+    Acl: Enclosure, n: int, rate_max: Array, *, search: Search = "full"
+) -> Ellipsoids:
+    """The invariant-ellipsoid state bound of z' = Acl z + G dw/dt, ||dw/dt|| <= 1, G = [0; -I].
+
+    lam is searched in (0, 2 rate_max) (log scale: 9 values and 10 golden steps for "full", 4 for
+    "coarse"); the best candidate is verified rigorously: Q > 0 and
+    -[[Acl Q + Q Acl' + lam Q, G], [G', -lam I]] > 0 for every Acl in the enclosure.
+    """
+    N, nz, _ = Acl.mid.shape
+    nw = nz - n
+    gain = np.full(N, np.inf)
+    Q_best = np.broadcast_to(np.eye(nz), (N, nz, nz)).copy()
+    lam_best = np.full(N, np.nan)
+    if search == "none":
+        return Ellipsoids(gain, Q_best, lam_best)
+    est = np.full(N, np.inf)
+
+    def value(loglam: Array) -> Array:
+        lam = np.exp(loglam)
+        res = lmi.ellipsoid_lmi(Acl.mid, lam, n)
+        t = np.where(res.ok, res.values["t"], np.inf)
+        t = np.where(np.isfinite(t) & (t > 0), t, np.inf)
+        better = t < est
+        est[better] = t[better]
+        Q_best[better] = res.values["Q"][better]
+        lam_best[better] = lam[better]
+        return t
+
+    base = np.log(rate_max)
+    grid = np.log(np.geomspace(0.02, 1.9, 9)) if search == "full" else np.log([0.1, 0.4, 0.8, 1.4])
+    vals = np.array([value(base + g) for g in grid])
+    if search == "full":
+        k = np.argmin(vals, axis=0)
+        lo, hi = base + grid[np.maximum(k - 1, 0)], base + grid[np.minimum(k + 1, grid.size - 1)]
+        a, b = hi - _GOLD * (hi - lo), lo + _GOLD * (hi - lo)
+        fa, fb = value(a), value(b)
+        for _ in range(10):
+            left = fa < fb
+            hi, lo = np.where(left, b, hi), np.where(left, lo, a)
+            new_a = np.where(left, hi - _GOLD * (hi - lo), b)
+            new_b = np.where(left, a, lo + _GOLD * (hi - lo))
+            fp = value(np.where(left, new_a, new_b))
+            fa, fb = np.where(left, fp, fb), np.where(left, fa, fp)
+            a, b = new_a, new_b
+    ok = np.isfinite(lam_best)
+    if ok.any():
+        idx = np.flatnonzero(ok)
+        Q = 0.5 * (Q_best[idx] + Q_best[idx].transpose(0, 2, 1))
+        lam = lam_best[idx]
+        Qe = exact(Q)
+        A = Enclosure(Acl.mid[idx], Acl.rad[idx])
+        AQ = A @ Qe
+        top = AQ + AQ.T + Qe.scale(lam)
+        G = np.vstack([np.zeros((n, nw)), -np.eye(nw)])
+        K = idx.size
+        mid = np.zeros((K, nz + nw, nz + nw))
+        rad = np.zeros_like(mid)
+        mid[:, :nz, :nz], rad[:, :nz, :nz] = top.mid, top.rad
+        mid[:, :nz, nz:], mid[:, nz:, :nz] = G, G.T
+        mid[:, nz:, nz:] = -lam[:, None, None] * np.eye(nw)
+        proven = is_positive_definite(Enclosure(-mid, rad)) & (min_eig_lower(Q) > 0)
+        bound = np.sqrt(np.maximum(max_eig_upper(Q[:, :n, :n]), 0.0)) * _UP
+        gain[idx] = np.where(proven, bound, np.inf)
+        Q_best[idx] = Q
+    return Ellipsoids(gain, Q_best, np.where(np.isfinite(gain), lam_best, np.nan))
+
+
+@dataclass(frozen=True)
+class CertificateArrays:
+    """Certificates of a stack of designs, per unit alpha (arrays with the stack's length first).
+
+    ``error_gain`` = M / |beta| (error bound per unit alpha); ``cascade_gain``,
+    ``ellipsoid_gain``: the state bounds per unit alpha; ``state_gain`` their minimum;
+    ``mismatch_gain`` = M0 ||B Kw + Bw|| / |beta0| (multiplies ||w||max when mismatched).
+    """
+
+    observer: DecayBounds
+    closed_loop: DecayBounds
+    error_gain: Array
+    cascade_gain: Array
+    ellipsoid: Ellipsoids
+    mismatch_gain: Array
+    BKw_norm: Array
+    verified: NDArray[np.bool_]
+
+    @property
+    def state_gain(self) -> Array:
+        return np.minimum(self.cascade_gain, self.ellipsoid.gain)
+
+
+def certify_arrays(
+    A: Array,
+    B: Array,
+    Bw: Array,
+    K: Array,
+    Kw: Array,
+    L: Array,
+    *,
+    search: Search = "full",
+    ellipsoid: bool = True,
+) -> CertificateArrays:
+    """Certify a stack of designs (arrays with the stack's length first), per unit alpha."""
+    AK = exact(A) + exact(B) @ exact(K)
+    F = -(exact(L) @ exact(Bw))
+    BKw = exact(B) @ exact(Kw)
+    obs = decay_bounds(F, search=search)
+    cl = decay_bounds(AK, search=search)
+    error_gain = np.where(obs.verified, obs.ratio * _UP, np.inf)
+    nbkw = norm2_upper(BKw)
+    cascade = np.where(cl.verified, cl.ratio * nbkw * error_gain * _UP, np.inf)
+    mismatch = np.where(cl.verified, cl.ratio * norm2_upper(BKw + exact(Bw)) * _UP, np.inf)
+    N, n = A.shape[0], A.shape[1]
+    if ellipsoid and search != "none":
+        nw = Bw.shape[2]
+        mid = np.zeros((N, n + nw, n + nw))
+        rad = np.zeros_like(mid)
+        mid[:, :n, :n], rad[:, :n, :n] = AK.mid, AK.rad
+        mid[:, :n, n:], rad[:, :n, n:] = BKw.mid, BKw.rad
+        mid[:, n:, n:], rad[:, n:, n:] = F.mid, F.rad
+        rate = np.where(
+            obs.verified & cl.verified, np.minimum(np.abs(obs.beta), np.abs(cl.beta)), 1.0
+        )
+        ell = ellipsoid_bounds(Enclosure(mid, rad), n, rate, search=search)
+    else:
+        ell = Ellipsoids(
+            np.full(N, np.inf), np.zeros((N, n + Bw.shape[2], n + Bw.shape[2])), np.full(N, np.nan)
+        )
+    return CertificateArrays(
+        obs, cl, error_gain, cascade, ell, mismatch, nbkw, obs.verified & cl.verified
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -290,75 +610,9 @@ class Certificate:
         return out
 
 
-def _loop_enclosures(d: Design) -> tuple[Enclosure, Enclosure, Enclosure]:
-    """A + B K, -L Bw and B Kw as enclosures of the exact products of the float matrices."""
-    p = d.plant
-    AK = exact(p.A) + exact(p.B) @ exact(d.K)
-    F = -(exact(d.L) @ exact(p.Bw))
-    BKw = exact(p.B) @ exact(d.Kw)
-    return AK, F, BKw
-
-
-def _ellipsoid_bound(
-    d: Design, AK: Enclosure, F: Enclosure, BKw: Enclosure, rate_max: float
-) -> tuple[float, Array | None, float | None]:
-    """Invariant ellipsoid of (15) for ||dw/dt|| <= 1: the proven limsup ||x||, Q and its rate."""
-    n, nw = d.plant.n, d.plant.nw
-    top = np.hstack([AK.mid, BKw.mid])
-    bottom = np.hstack([np.zeros((nw, n)), F.mid])
-    Acl = np.vstack([top, bottom])
-    G = np.vstack([np.zeros((n, nw)), -np.eye(nw)])
-    C = np.hstack([np.eye(n), np.zeros((n, nw))])
-    # the enclosure of the exact closed-loop matrix, blockwise
-    mid = Acl
-    rad = np.vstack([np.hstack([AK.rad, BKw.rad]), np.hstack([np.zeros((nw, n)), F.rad])])
-    Acl_enc = Enclosure(mid, rad)
-    problem = lmi.ellipsoid_lmi(Acl, G, C)
-    best: tuple[float, Array | None, float | None] = (math.inf, None, None)
-
-    def value(lam: float) -> float:
-        nonlocal best
-        try:
-            Q, _ = problem.solve(lam)
-        except (InfeasibleError, SolverError):
-            return math.inf
-        if not float(min_eig_lower(Q)) > 0:
-            return math.inf
-        Qe = exact(Q)
-        blk_top = Acl_enc @ Qe
-        top_blk = blk_top + blk_top.T + Qe.scale(lam)
-        N = Enclosure(
-            np.block([[top_blk.mid, G], [G.T, -lam * np.eye(nw)]]),
-            np.block(
-                [
-                    [top_blk.rad, np.zeros((n + nw, nw))],
-                    [np.zeros((nw, n + nw)), np.zeros((nw, nw))],
-                ]
-            ),
-        )
-        if not bool(is_positive_definite(-N)):
-            return math.inf
-        bound = math.sqrt(max(float(max_eig_upper(Q[:n, :n])), 0.0)) * _UP
-        if bound < best[0]:
-            best = (bound, Q, lam)
-        return bound
-
-    # lam in (0, 2 rate_max): scan on a log grid, then refine by golden section in log(lam)
-    grid = list(np.geomspace(0.02, 1.9, 9) * rate_max)
-    vals = [value(float(lam)) for lam in grid]
-    k = int(np.argmin(vals))
-    if math.isfinite(vals[k]):
-        lo = math.log(grid[max(k - 1, 0)])
-        hi = math.log(grid[min(k + 1, len(grid) - 1)])
-        g = (math.sqrt(5.0) - 1.0) / 2.0
-        a, b = hi - g * (hi - lo), lo + g * (hi - lo)
-        for _ in range(10):
-            if value(math.exp(a)) < value(math.exp(b)):
-                hi = b
-            else:
-                lo = a
-            a, b = hi - g * (hi - lo), lo + g * (hi - lo)
-    return best
+def _times(alpha: float, gain: float) -> float:
+    """alpha * gain, rounded up; inf when the gain is not proven."""
+    return alpha * gain * _UP if math.isfinite(gain) else math.inf
 
 
 def certify(
@@ -392,18 +646,25 @@ def certify(
         raise InputError(f"alpha (the bound on ||dw/dt||) must be finite and >= 0; got {alpha}")
     if w_max is not None and (not math.isfinite(w_max) or w_max < 0):
         raise InputError(f"w_max (the bound on ||w||) must be finite and >= 0; got {w_max}")
-    AK, F, BKw = _loop_enclosures(design)
-    obs = decay_bound(F)
-    cl = decay_bound(AK)
+    p = design.plant
+    arr = certify_arrays(
+        p.A[None],
+        p.B[None],
+        p.Bw[None],
+        design.K[None],
+        design.Kw[None],
+        design.L[None],
+        search="full",
+        ellipsoid=ellipsoid and design.matched,
+    )
+    obs, cl = arr.observer.at(0), arr.closed_loop.at(0)
     notes: list[str] = []
-    error_bound = alpha * obs.M / abs(obs.beta) * _UP if obs.verified else math.inf
-    nbkw = float(norm2_upper(BKw))
-    cascade = cl.M * nbkw / abs(cl.beta) * error_bound * _UP if cl.verified else math.inf
-    bounds = {"cascade": cascade}
+    error_bound = _times(alpha, float(arr.error_gain[0]))
+    bounds = {"cascade": _times(alpha, float(arr.cascade_gain[0]))}
     Q_ell: Array | None = None
     rate: float | None = None
     if not design.matched:
-        r = float(norm2_upper(BKw + exact(design.plant.Bw)))
+        r = float(norm2_upper(exact(p.B) @ exact(design.Kw) + exact(p.Bw)))
         notes.append(
             f"mismatched disturbance: ||B Kw + Bw|| = {r:.3g}, so x depends on w itself, not only "
             f"on dw/dt; the state bound needs w_max"
@@ -411,15 +672,21 @@ def certify(
         if w_max is None:
             bounds["cascade"] = math.inf
         else:
-            bounds["cascade"] = (cascade + cl.M * r / abs(cl.beta) * w_max) * _UP
+            bounds["cascade"] = (
+                bounds["cascade"] + _times(w_max, float(arr.mismatch_gain[0]))
+            ) * _UP
             notes.append(f"state bound assumes ||w|| <= w_max = {w_max:g}")
     elif ellipsoid:
-        rate_max = min(abs(cl.beta), abs(obs.beta)) if cl.verified and obs.verified else 1.0
-        unit, Q_ell, rate = _ellipsoid_bound(design, AK, F, BKw, rate_max)
-        bounds["ellipsoid"] = unit * alpha * _UP if math.isfinite(unit) else math.inf
-        if not math.isfinite(unit):
+        gain = float(arr.ellipsoid.gain[0])
+        bounds["ellipsoid"] = _times(alpha, gain)
+        if math.isfinite(gain):
+            Q_ell, rate = arr.ellipsoid.Q[0], float(arr.ellipsoid.rate[0])
+        else:
             notes.append("the invariant-ellipsoid LMI gave no verified bound")
-    state_bound = min(bounds.values())
+    if not obs.verified:
+        notes.append("no (M, beta) of -L Bw verified")
+    if not cl.verified:
+        notes.append("no (M0, beta0) of A + B K verified")
     verified = obs.verified and cl.verified and math.isfinite(error_bound)
     return Certificate(
         design=design,
@@ -427,14 +694,14 @@ def certify(
         M=obs.M,
         beta=obs.beta,
         error_bound=error_bound,
-        state_bound=state_bound,
+        state_bound=min(bounds.values()),
         state_bounds=bounds,
         observer=obs,
         closed_loop=cl,
         ellipsoid_Q=Q_ell,
         ellipsoid_rate=rate,
         w_max=w_max,
-        BKw_norm=nbkw,
+        BKw_norm=float(arr.BKw_norm[0]),
         verified=verified,
         notes=tuple(notes),
     )

@@ -27,7 +27,7 @@ from .plant import (
     matching_gain,
 )
 
-__all__ = ["Design", "design", "lqr"]
+__all__ = ["Design", "design", "lqr", "lqr_many"]
 
 Array = NDArray[np.float64]
 
@@ -176,6 +176,58 @@ def lqr(A: Array, B: Array, Q: Array, R: Array) -> tuple[Array, Array]:
             "the LQR gain does not stabilize A + B K; (Q, A) has unobservable unstable modes: "
             "make Q positive definite"
         )
+    return K, P
+
+
+def lqr_many(A: Array, B: Array, Q: Array, R: Array) -> tuple[Array, Array]:
+    """LQR gains K = -R^-1 B'P (u = K x) for a stack of plants, in one batched computation.
+
+    P from the stable invariant subspace of the Hamiltonian [[A, -B R^-1 B'], [-Q, -A']]
+    (numpy's batched eigen-decomposition), refined by two Newton-Kleinman steps (batched
+    Lyapunov solves). Returns K (N, m, n) and P (N, n, n). Every answer passes the checks of
+    :func:`lqr`; a plant whose batched answer does not is recomputed by :func:`lqr` (which raises
+    with its own message).
+    """
+    N, n, m = B.shape
+    Rinv = np.linalg.inv(R)
+    Bt = B.transpose(0, 2, 1)
+    S = B @ Rinv @ Bt
+    Qb = np.broadcast_to(Q, (N, n, n))
+    H = np.block([[A, -S], [-Qb, -A.transpose(0, 2, 1)]])
+    eye = np.eye(n)
+    with np.errstate(all="ignore"):
+        w, V = np.linalg.eig(H)
+        idx = np.argsort(w.real, axis=1)[:, :n]
+        U = np.take_along_axis(V, idx[:, None, :], axis=2)
+        U1, U2 = U[:, :n], U[:, n:]
+        P = np.real(
+            np.linalg.solve(U1.transpose(0, 2, 1), U2.transpose(0, 2, 1)).transpose(0, 2, 1)
+        )
+        P = 0.5 * (P + P.transpose(0, 2, 1))
+        for _ in range(2):
+            K = Rinv @ Bt @ P
+            AKt = (A - B @ K).transpose(0, 2, 1)
+            rhs = -(Qb + K.transpose(0, 2, 1) @ R @ K)
+            # AK'X + X AK = rhs, column-major vec: (I kron AK' + AK' kron I) vec(X)
+            lyap = np.einsum("ij,nkl->nikjl", eye, AKt) + np.einsum("nij,kl->nikjl", AKt, eye)
+            X = np.linalg.solve(
+                lyap.reshape(N, n * n, n * n), rhs.transpose(0, 2, 1).reshape(N, n * n, 1)
+            )
+            X = X.reshape(N, n, n).transpose(0, 2, 1)
+            P = 0.5 * (X + X.transpose(0, 2, 1))
+        K = -(Rinv @ Bt @ P)
+        res = A.transpose(0, 2, 1) @ P + P @ A - P @ S @ P + Qb
+        scale = (
+            1.0
+            + np.linalg.norm(Qb, axis=(1, 2))
+            + np.linalg.norm(A.transpose(0, 2, 1) @ P, axis=(1, 2))
+        )
+        ok = np.isfinite(P).all(axis=(1, 2)) & (
+            np.linalg.norm(res, axis=(1, 2)) <= RICCATI_RTOL * scale
+        )
+        ok &= np.linalg.eigvals(A + B @ K).real.max(axis=1) < 0
+    for k in np.flatnonzero(~ok):
+        K[k], P[k] = lqr(A[k], B[k], Q, R)
     return K, P
 
 

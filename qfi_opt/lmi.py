@@ -1,51 +1,55 @@
-"""The LMIs of the design and the certificate, as small cvxpy problems solved by Clarabel.
+"""The LMIs of the design and the certificate, formulated in cvxpy and solved by Clarabel.
 
-Every problem here is built once per matrix size and data, with the decay rate as a cvxpy
-``Parameter`` so that a line search re-solves without recompiling (DPP). cvxpy objects never
-leave this module: callers get numpy arrays back, and must verify them (:mod:`qfi_opt.verify`);
-a status other than ``optimal`` is an error, never a result (Clarabel's ``AlmostSolved`` is
-mapped by cvxpy to ``optimal_inaccurate`` and refused here).
+Each LMI is one small cvxpy problem with its data as ``Parameter`` objects (DPP), built once per
+matrix size and solved for a whole stack of data by :class:`qfi_opt.sdp.BatchSDP` (one
+block-diagonal Clarabel problem; one instance is a stack of one). cvxpy objects never leave this
+module: callers get numpy arrays and per-instance statuses back, and must verify the answers
+(:mod:`qfi_opt.verify`). Only Clarabel's ``Solved`` counts as a solution: ``AlmostSolved``,
+``MaxIterations``, ``InsufficientProgress`` and numerical errors are failures, and only
+``PrimalInfeasible`` proves an LMI infeasible.
 """
 
 from __future__ import annotations
 
-import warnings
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cache
 from typing import Any
 
 import cvxpy as cp
 import numpy as np
+from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import dims_to_solver_cones
 from numpy.typing import NDArray
 
+from . import sdp
 from .errors import InfeasibleError, SolverError
+from .sdp import CLARABEL_SETTINGS, BatchResult, BatchSDP
 
 __all__ = [
     "CLARABEL_SETTINGS",
-    "DecayLMI",
+    "DELTA",
     "SolveStats",
+    "common_lyapunov",
+    "common_observer_gain",
+    "decay_lmi",
     "ellipsoid_lmi",
     "observer_gain_lmi",
-    "solve",
+    "observer_gains",
+    "raise_for_status",
     "state_feedback_lmi",
 ]
 
 Array = NDArray[np.float64]
 
-#: Clarabel settings used for every solve (its defaults, written out so reports can show them).
-CLARABEL_SETTINGS: dict[str, Any] = {
-    "tol_gap_abs": 1e-8,
-    "tol_gap_rel": 1e-8,
-    "tol_feas": 1e-8,
-    "max_iter": 200,
-}
-
 #: Relative strictness margin of every LMI: "<< 0" is solved as "<< -DELTA * scale * I".
 DELTA = 1e-6
+#: Weight of trace(X) in the state-feedback LMI's objective: keeps its optimum attained.
+X_REG = 1e-4
 
 
 @dataclass(frozen=True)
 class SolveStats:
-    """What the solver reported for one solve."""
+    """What the solver reported for one (batched) solve."""
 
     what: str
     status: str
@@ -61,33 +65,11 @@ class SolveStats:
         }
 
 
-def solve(problem: cp.Problem, what: str) -> SolveStats:
-    """Solve with Clarabel; raise unless the status is ``optimal``.
-
-    Raises
-    ------
-    InfeasibleError
-        The LMI has no solution (Clarabel: PrimalInfeasible).
-    SolverError
-        Any other status: AlmostSolved, MaxIterations, InsufficientProgress, numerical error.
-    """
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            problem.solve(solver=cp.CLARABEL, **CLARABEL_SETTINGS)
-        status = str(problem.status)
-    except cp.error.SolverError as exc:
-        status = f"solver_error ({exc})"
-    stats = problem.solver_stats
-    out = SolveStats(
-        what,
-        status,
-        int(getattr(stats, "num_iters", 0) or 0),
-        float(getattr(stats, "solve_time", 0.0) or 0.0),
-    )
-    if status == cp.OPTIMAL:
-        return out
-    if status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+def raise_for_status(status: str, what: str) -> None:
+    """Raise unless Clarabel's status is ``Solved``."""
+    if status == "Solved":
+        return
+    if status == "PrimalInfeasible":
         raise InfeasibleError(f"{what}: the LMI is infeasible (Clarabel: {status})")
     raise SolverError(
         f"{what}: Clarabel stopped with status {status!r}, which is not accepted as a solution; "
@@ -95,136 +77,183 @@ def solve(problem: cp.Problem, what: str) -> SolveStats:
     )
 
 
-def _scale(*mats: Array) -> float:
-    return max(1.0, *(float(np.abs(m).max()) for m in mats))
+def _scale(*mats: Array) -> Array:
+    """max(1, max |entry|) per instance of stacks (N, ., .)."""
+    return np.maximum(1.0, np.max([np.abs(m).max(axis=(-2, -1)) for m in mats], axis=0))
 
 
-@dataclass
-class DecayLMI:
-    """For a fixed beta: P >= I, P <= t I, F'P + PF - 2 beta P << -delta I, minimise t.
+def _sym(X: Any) -> Any:
+    return 0.5 * (X + X.T)
 
-    A solution gives ||exp(F t)|| <= sqrt(cond(P)) exp(beta t) (Theorem 1's M and beta),
-    with M = sqrt(t) at the optimum. ``solve(beta)`` returns P.
+
+@cache
+def _decay_template(n: int) -> BatchSDP:
+    """For fixed beta: P >= I, P <= t I, F'P + PF - 2 beta P << -delta I, minimise t."""
+    F, beta, delta = cp.Parameter((n, n)), cp.Parameter(), cp.Parameter()
+    P, t = cp.Variable((n, n), symmetric=True), cp.Variable()
+    eye = np.eye(n)
+    cons = [P >> eye, P << t * eye, _sym(F.T @ P + P @ F - 2 * beta * P) << -delta * eye]
+    return BatchSDP(cp.Problem(cp.Minimize(t), cons), [F, beta, delta], {"P": P, "t": t})
+
+
+def decay_lmi(F: Array, beta: Array) -> BatchResult:
+    """Solve the decay-rate LMI for each F (N, n, n) at its beta (N,): the smallest cond(P).
+
+    A solution gives ||exp(F t)|| <= sqrt(cond(P)) exp(beta t) (Theorem 1's M and beta).
     """
+    F = np.asarray(F, dtype=np.float64)
+    return _decay_template(F.shape[-1]).solve(F, beta, DELTA * _scale(F))
 
-    F: Array
-    problem: cp.Problem = field(init=False)
-    _P: cp.Variable = field(init=False)
-    _beta: cp.Parameter = field(init=False)
 
-    def __post_init__(self) -> None:
-        n = self.F.shape[0]
-        P = cp.Variable((n, n), symmetric=True)
-        t = cp.Variable()
-        beta = cp.Parameter()
-        eye = np.eye(n)
-        delta = DELTA * _scale(self.F)
-        lhs = self.F.T @ P + P @ self.F - 2 * beta * P
-        cons = [P >> eye, P << t * eye, 0.5 * (lhs + lhs.T) << -delta * eye]
-        self.problem = cp.Problem(cp.Minimize(t), cons)
-        self._P, self._beta = P, beta
+@cache
+def _observer_template(n: int, nw: int, bounded: bool) -> BatchSDP:
+    Bw, decay, delta = cp.Parameter((n, nw)), cp.Parameter(), cp.Parameter()
+    params = [Bw, decay, delta]
+    P, Z, t = cp.Variable((nw, nw), symmetric=True), cp.Variable((nw, n)), cp.Variable()
+    cons = [
+        P >> np.eye(nw),
+        _sym(Z @ Bw) - decay * P >> delta * np.eye(nw),
+        cp.bmat([[t * np.eye(nw), Z], [Z.T, t * np.eye(n)]]) >> 0,
+    ]
+    if bounded:
+        gmax = cp.Parameter()
+        params.append(gmax)
+        cons.append(t <= gmax)
+    return BatchSDP(cp.Problem(cp.Minimize(t), cons), params, {"P": P, "Z": Z})
 
-    def solve(self, beta: float) -> tuple[Array, SolveStats]:
-        self._beta.value = float(beta)
-        stats = solve(self.problem, f"decay-rate LMI (beta = {beta:.6g})")
-        P = np.asarray(self._P.value, dtype=np.float64)
-        return 0.5 * (P + P.T), stats
+
+def observer_gains(
+    Bw: Array, decay: Array, max_norm: float | None = None
+) -> tuple[Array, list[str]]:
+    """Observer gains L with -L Bw Hurwitz at decay rate ``decay`` and ||L|| smallest.
+
+    With P = P' >= I (nw x nw) and Z = P L: (-L Bw)'P + P(-L Bw) <= -2 decay P reads
+    Z Bw + Bw'Z' - 2 decay P >= delta I; ||L|| <= ||P^-1|| ||Z|| <= ||Z||, and ||Z|| is minimised
+    (Theorem 1 needs -L Bw Hurwitz; the paper asks for a law that is "not aggressive").
+    ``max_norm`` adds ||Z|| <= max_norm. Bw: (N, n, nw), decay: (N,). Returns L (N, nw, n) and
+    the per-instance statuses.
+    """
+    Bw = np.asarray(Bw, dtype=np.float64)
+    N, n, nw = Bw.shape
+    decay = np.broadcast_to(np.asarray(decay, dtype=np.float64), (N,))
+    delta = DELTA * _scale(Bw) * np.maximum(1.0, decay)
+    tpl = _observer_template(n, nw, max_norm is not None)
+    args: list[Any] = [Bw, decay, delta] + ([max_norm] if max_norm is not None else [])
+    res = tpl.solve(*args)
+    P = res.values["P"]
+    L = np.linalg.solve(0.5 * (P + P.transpose(0, 2, 1)), res.values["Z"])
+    return np.asarray(L, dtype=np.float64), res.status
 
 
 def observer_gain_lmi(
     Bw: Array, decay: float, max_norm: float | None = None
 ) -> tuple[Array, SolveStats]:
-    """Observer gain L with -L Bw Hurwitz at decay rate ``decay`` and ||L|| as small as possible.
-
-    With P = P' >= I (nw x nw) and Z = P L: (-L Bw)'P + P(-L Bw) <= -2 decay P reads
-    Z Bw + Bw'Z' - 2 decay P >= delta I; ||L|| <= ||P^-1|| ||Z|| <= ||Z||, and ||Z|| is minimised
-    (Theorem 1 needs -L Bw Hurwitz; the paper asks for a law that is "not aggressive").
-    ``max_norm`` adds ||Z|| <= max_norm (infeasible if the decay rate needs a larger gain).
-    """
-    n, nw = Bw.shape
-    P = cp.Variable((nw, nw), symmetric=True)
-    Z = cp.Variable((nw, n))
-    delta = DELTA * _scale(Bw) * max(1.0, decay)
-    ZB = Z @ Bw
-    cons = [P >> np.eye(nw), 0.5 * (ZB + ZB.T) - decay * P >> delta * np.eye(nw)]
-    norm = cp.sigma_max(Z)
-    if max_norm is not None:
-        cons.append(norm <= max_norm)
-    prob = cp.Problem(cp.Minimize(norm), cons)
-    stats = solve(
-        prob,
-        f"observer-gain LMI (decay {decay:g}" + (f", ||L|| <= {max_norm:g})" if max_norm else ")"),
+    """The observer-gain LMI of :func:`observer_gains` for one plant; raises unless solved."""
+    L, status = observer_gains(Bw[None], np.array([decay]), max_norm)
+    what = f"observer-gain LMI (decay {decay:g}" + (
+        f", ||L|| <= {max_norm:g})" if max_norm else ")"
     )
-    Pv = np.asarray(P.value, dtype=np.float64)
-    L = np.linalg.solve(0.5 * (Pv + Pv.T), np.asarray(Z.value, dtype=np.float64))
-    return np.asarray(L, dtype=np.float64), stats
+    raise_for_status(status[0], what)
+    return L[0], SolveStats(what, status[0], 0, 0.0)
+
+
+@cache
+def _feedback_template(n: int, m: int) -> BatchSDP:
+    A, B, decay, delta = cp.Parameter((n, n)), cp.Parameter((n, m)), cp.Parameter(), cp.Parameter()
+    X, Y, k = cp.Variable((n, n), symmetric=True), cp.Variable((m, n)), cp.Variable()
+    AXBY = A @ X + B @ Y
+    cons = [
+        X >> np.eye(n),
+        _sym(AXBY + AXBY.T + 2 * decay * X) << -delta * np.eye(n),
+        cp.bmat([[k * np.eye(m), Y], [Y.T, X]]) >> 0,
+    ]
+    return BatchSDP(
+        cp.Problem(cp.Minimize(k + X_REG * cp.trace(X)), cons),
+        [A, B, decay, delta],
+        {"X": X, "Y": Y},
+    )
 
 
 def state_feedback_lmi(A: Array, B: Array, decay: float) -> tuple[Array, SolveStats]:
     """State feedback K with A + B K Hurwitz at decay rate ``decay`` and a small ||K||.
 
     With X = X' >= I and Y = K X: A X + X A' + B Y + Y'B' + 2 decay X << -delta I, and
-    [[k I, Y], [Y', X]] >= 0 bounds ||K|| <= sqrt(k); k is minimised.
+    [[k I, Y], [Y', X]] >= 0 bounds ||K|| <= sqrt(k); k + X_REG trace(X) is minimised (the
+    infimum of k alone is not attained when an open-loop mode already decays faster than
+    ``decay``: X then grows without bound and Clarabel stops with AlmostSolved).
     """
     n, m = B.shape
-    X = cp.Variable((n, n), symmetric=True)
-    Y = cp.Variable((m, n))
-    k = cp.Variable()
-    delta = DELTA * _scale(A, B) * max(1.0, decay)
-    AXBY = A @ X + B @ Y
-    cons = [
-        X >> np.eye(n),
-        AXBY + AXBY.T + 2 * decay * X << -delta * np.eye(n),
-        cp.bmat([[k * np.eye(m), Y], [Y.T, X]]) >> 0,
-    ]
-    prob = cp.Problem(cp.Minimize(k), cons)
-    stats = solve(prob, f"state-feedback LMI (decay {decay:g})")
-    Xv = np.asarray(X.value, dtype=np.float64)
-    K = np.linalg.solve(0.5 * (Xv + Xv.T), np.asarray(Y.value, dtype=np.float64).T).T
-    return np.asarray(K, dtype=np.float64), stats
+    delta = DELTA * float(_scale(A[None], B[None])[0]) * max(1.0, decay)
+    res = _feedback_template(n, m).solve(A, B, decay, delta)
+    what = f"state-feedback LMI (decay {decay:g})"
+    raise_for_status(res.status[0], what)
+    X, Y = res.values["X"][0], res.values["Y"][0]
+    K = np.linalg.solve(0.5 * (X + X.T), Y.T).T
+    return np.asarray(K, dtype=np.float64), SolveStats(
+        what, res.status[0], res.iterations, res.solve_time
+    )
 
 
-@dataclass
-class EllipsoidLMI:
-    """Invariant ellipsoid of z' = F z + G d, ||d|| <= 1, for a fixed rate lam > 0.
+@cache
+def _ellipsoid_template(n: int, nw: int) -> BatchSDP:
+    """Invariant ellipsoid of z' = F z + G d, ||d|| <= 1, G = [0; -I], for a fixed rate lam.
 
-    Q = Q' >> 0 with [[F Q + Q F' + lam Q, G], [G', -lam I]] << 0 makes V = z'Q^{-1}z satisfy
-    V' <= -lam (V - ||d||^2); then ||C z|| <= sqrt(lambda_max(C Q C')) ultimately. t >= that
-    eigenvalue is minimised. ``solve(lam)`` returns Q.
+    Q >> 0 with [[F Q + Q F' + lam Q, G], [G', -lam I]] << 0 makes V = z'Q^-1 z satisfy
+    V' <= -lam (V - ||d||^2); then ||x|| <= sqrt(lambda_max(Q_xx)) ultimately; t >= that
+    eigenvalue is minimised.
     """
-
-    F: Array
-    G: Array
-    C: Array
-    problem: cp.Problem = field(init=False)
-    _Q: cp.Variable = field(init=False)
-    _lam: cp.Parameter = field(init=False)
-
-    def __post_init__(self) -> None:
-        nz, nd = self.G.shape
-        Q = cp.Variable((nz, nz), symmetric=True)
-        t = cp.Variable()
-        lam = cp.Parameter(nonneg=True)
-        delta = DELTA * _scale(self.F, self.G)
-        FQ = self.F @ Q
-        top = FQ + FQ.T + lam * Q
-        block = cp.bmat([[top, self.G], [self.G.T, -lam * np.eye(nd)]])
-        CQC = self.C @ Q @ self.C.T
-        cons = [
-            Q >> delta * np.eye(nz),
-            0.5 * (block + block.T) << -delta * np.eye(nz + nd),
-            0.5 * (CQC + CQC.T) << t * np.eye(self.C.shape[0]),
-        ]
-        self.problem = cp.Problem(cp.Minimize(t), cons)
-        self._Q, self._lam = Q, lam
-
-    def solve(self, lam: float) -> tuple[Array, SolveStats]:
-        self._lam.value = float(lam)
-        stats = solve(self.problem, f"invariant-ellipsoid LMI (lambda = {lam:.6g})")
-        Q = np.asarray(self._Q.value, dtype=np.float64)
-        return 0.5 * (Q + Q.T), stats
+    nz = n + nw
+    F, lam, delta = cp.Parameter((nz, nz)), cp.Parameter(), cp.Parameter()
+    Q, t = cp.Variable((nz, nz), symmetric=True), cp.Variable()
+    G = np.vstack([np.zeros((n, nw)), -np.eye(nw)])
+    FQ = F @ Q
+    block = cp.bmat([[FQ + FQ.T + lam * Q, G], [G.T, -lam * np.eye(nw)]])
+    cons = [
+        Q >> delta * np.eye(nz),
+        _sym(block) << -delta * np.eye(nz + nw),
+        _sym(Q[:n, :n]) << t * np.eye(n),
+    ]
+    return BatchSDP(cp.Problem(cp.Minimize(t), cons), [F, lam, delta], {"Q": Q, "t": t})
 
 
-def ellipsoid_lmi(F: Array, G: Array, C: Array) -> EllipsoidLMI:
-    """Build the invariant-ellipsoid problem once for a line search over its rate."""
-    return EllipsoidLMI(F, G, C)
+def ellipsoid_lmi(F: Array, lam: Array, n: int) -> BatchResult:
+    """Solve the invariant-ellipsoid LMI of the closed loop (15), F (N, n + nw, n + nw)."""
+    F = np.asarray(F, dtype=np.float64)
+    nw = F.shape[-1] - n
+    return _ellipsoid_template(n, nw).solve(F, lam, DELTA * _scale(F))
+
+
+def common_lyapunov(mats: Sequence[Array], beta: float) -> Array:
+    """One P >= I with M'P + PM <= 2 beta P - delta I for every M, cond(P) smallest."""
+    nz = mats[0].shape[0]
+    P, t = cp.Variable((nz, nz), symmetric=True), cp.Variable()
+    eye = np.eye(nz)
+    delta = DELTA * float(max(1.0, max(np.abs(M).max() for M in mats)))
+    cons = [P >> eye, P << t * eye]
+    cons += [_sym(M.T @ P + P @ M - 2 * beta * P) << -delta * eye for M in mats]
+    prob = cp.Problem(cp.Minimize(t), cons)
+    _solve_plain(prob, f"common Lyapunov LMI (beta = {beta:.4g})")
+    Pv = np.asarray(P.value, dtype=np.float64)
+    return 0.5 * (Pv + Pv.T)
+
+
+def common_observer_gain(Bw: Array, decay: float) -> Array:
+    """One L (and one P) with Z Bw_k + Bw_k'Z' - 2 decay P >= delta I for every Bw_k, ||Z|| smallest."""
+    N, n, nw = Bw.shape
+    P, Z, t = cp.Variable((nw, nw), symmetric=True), cp.Variable((nw, n)), cp.Variable()
+    delta = DELTA * float(max(1.0, np.abs(Bw).max())) * max(1.0, decay)
+    cons = [P >> np.eye(nw), cp.bmat([[t * np.eye(nw), Z], [Z.T, t * np.eye(n)]]) >> 0]
+    cons += [_sym(Z @ Bw[k]) - decay * P >> delta * np.eye(nw) for k in range(N)]
+    prob = cp.Problem(cp.Minimize(t), cons)
+    _solve_plain(prob, f"constant observer-gain LMI (decay {decay:g})")
+    Pv = np.asarray(P.value, dtype=np.float64)
+    return np.asarray(np.linalg.solve(0.5 * (Pv + Pv.T), np.asarray(Z.value)), dtype=np.float64)
+
+
+def _solve_plain(prob: cp.Problem, what: str) -> None:
+    """Solve a one-off cvxpy problem through the same Clarabel seam and status rules."""
+    data, chain, inverse = prob.get_problem_data(cp.CLARABEL)
+    sol = sdp.run_clarabel(data["c"], data["A"], data["b"], dims_to_solver_cones(data["dims"]))
+    raise_for_status(str(sol.status), what)
+    inverse[-1].solver_options = {}
+    prob.unpack_results(sol, chain, inverse)

@@ -53,6 +53,9 @@ class Enclosure:
     mid: Array
     rad: Array
 
+    # numpy must defer to the reflected methods: ``ndarray @ Enclosure`` -> __rmatmul__
+    __array_ufunc__ = None
+
     @property
     def T(self) -> Enclosure:
         return Enclosure(np.swapaxes(self.mid, -1, -2), np.swapaxes(self.rad, -1, -2))

@@ -1,0 +1,214 @@
+"""Interval evaluation of CasADi SX functions of one scalar parameter, for certificates that hold
+between grid points.
+
+:class:`IntervalFunction` walks the instructions of an SX ``casadi.Function`` and evaluates them
+in interval arithmetic on a stack of intervals [lo, hi], rounding every bound outward, so the
+result encloses every value the function takes on each interval. The enclosure is tightened by
+the mean-value form f(X) in f(c) + f'(X) (X - c), with f' the CasADi derivative.
+
+Supported operations: + - * /, negation, powers, sqrt, exp, log, sin, cos, tan, atan, tanh,
+sinh, cosh, abs, min, max, 1/x and constants; anything else raises ModelError (the model
+then cannot be certified between grid points, which the schedule reports).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from .errors import ModelError
+from .verify import Enclosure
+
+__all__ = ["IntervalFunction", "to_enclosure"]
+
+Array = NDArray[np.float64]
+
+_REL = 4.0 * 2.0**-52  # outward rounding: a few ulps, covers libm's error on transcendentals
+_ABS = 1e-300
+
+
+def _out(lo: Array, hi: Array) -> tuple[Array, Array]:
+    lo = np.where(np.isfinite(lo), lo - (np.abs(lo) * _REL + _ABS), lo)
+    hi = np.where(np.isfinite(hi), hi + (np.abs(hi) * _REL + _ABS), hi)
+    bad = np.isnan(lo) | np.isnan(hi)
+    return np.where(bad, -np.inf, lo), np.where(bad, np.inf, hi)
+
+
+def _mul(a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
+    with np.errstate(invalid="ignore"):
+        p = np.stack([a * c, a * d, b * c, b * d])
+    p = np.where(np.isnan(p), 0.0, p)  # 0 * inf: the product of an exact 0 is 0
+    return _out(p.min(axis=0), p.max(axis=0))
+
+
+def _inv(a: Array, b: Array) -> tuple[Array, Array]:
+    zero = (a <= 0) & (b >= 0)
+    with np.errstate(divide="ignore"):
+        lo, hi = 1.0 / b, 1.0 / a
+    return _out(np.where(zero, -np.inf, lo), np.where(zero, np.inf, hi))
+
+
+def _monotone(fun: Callable[[Array], Array], a: Array, b: Array) -> tuple[Array, Array]:
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        return _out(fun(a), fun(b))
+
+
+def _sq(a: Array, b: Array) -> tuple[Array, Array]:
+    lo = np.where((a <= 0) & (b >= 0), 0.0, np.minimum(a * a, b * b))
+    return _out(lo, np.maximum(a * a, b * b))
+
+
+def _intpow(a: Array, b: Array, k: int) -> tuple[Array, Array]:
+    if k == 0:
+        return np.ones_like(a), np.ones_like(a)
+    if k < 0:
+        lo, hi = _intpow(a, b, -k)
+        return _inv(lo, hi)
+    if k % 2:
+        return _out(a**k, b**k)
+    lo = np.where((a <= 0) & (b >= 0), 0.0, np.minimum(np.abs(a), np.abs(b)) ** k)
+    return _out(lo, np.maximum(np.abs(a), np.abs(b)) ** k)
+
+
+def _periodic(
+    fun: Callable[[Array], Array], a: Array, b: Array, peak: float
+) -> tuple[Array, Array]:
+    """Range of sin (peak = pi/2) or cos (peak = 0) on [a, b]."""
+    fa, fb = fun(a), fun(b)
+    lo, hi = np.minimum(fa, fb), np.maximum(fa, fb)
+    two_pi = 2.0 * np.pi
+    k_max = np.ceil((a - peak) / two_pi)  # a peak peak + 2 pi k inside [a, b]
+    has_max = peak + two_pi * k_max <= b
+    k_min = np.ceil((a - peak - np.pi) / two_pi)
+    has_min = peak + np.pi + two_pi * k_min <= b
+    wide = (b - a) >= two_pi
+    hi = np.where(has_max | wide, 1.0, hi)
+    lo = np.where(has_min | wide, -1.0, lo)
+    lo, hi = _out(lo, hi)
+    return np.maximum(lo, -1.0), np.minimum(hi, 1.0)
+
+
+_UNARY: dict[int, Callable[[Array, Array], tuple[Array, Array]]] = {
+    ca.OP_NEG: lambda a, b: (-b, -a),
+    ca.OP_SQ: _sq,
+    ca.OP_TWICE: lambda a, b: (2.0 * a, 2.0 * b),
+    ca.OP_INV: _inv,
+    ca.OP_EXP: lambda a, b: _monotone(np.exp, a, b),
+    ca.OP_LOG: lambda a, b: _monotone(np.log, np.where(a > 0, a, np.nan), b),
+    ca.OP_SQRT: lambda a, b: _monotone(np.sqrt, np.where(a >= 0, a, np.nan), b),
+    ca.OP_SIN: lambda a, b: _periodic(np.sin, a, b, np.pi / 2),
+    ca.OP_COS: lambda a, b: _periodic(np.cos, a, b, 0.0),
+    ca.OP_ATAN: lambda a, b: _monotone(np.arctan, a, b),
+    ca.OP_TANH: lambda a, b: _monotone(np.tanh, a, b),
+    ca.OP_SINH: lambda a, b: _monotone(np.sinh, a, b),
+    ca.OP_FABS: lambda a, b: (
+        np.where((a <= 0) & (b >= 0), 0.0, np.minimum(np.abs(a), np.abs(b))),
+        np.maximum(np.abs(a), np.abs(b)),
+    ),
+    ca.OP_COSH: lambda a, b: _out(
+        np.where((a <= 0) & (b >= 0), 1.0, np.minimum(np.cosh(a), np.cosh(b))),
+        np.maximum(np.cosh(a), np.cosh(b)),
+    ),
+}
+
+
+def _tan(a: Array, b: Array) -> tuple[Array, Array]:
+    pole = np.floor((a - np.pi / 2) / np.pi) != np.floor((b - np.pi / 2) / np.pi)
+    lo, hi = _monotone(np.tan, a, b)
+    return np.where(pole, -np.inf, lo), np.where(pole, np.inf, hi)
+
+
+_UNARY[ca.OP_TAN] = _tan
+
+
+def _binary(op: int, a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
+    if op == ca.OP_ADD:
+        return _out(a + c, b + d)
+    if op == ca.OP_SUB:
+        return _out(a - d, b - c)
+    if op == ca.OP_MUL:
+        return _mul(a, b, c, d)
+    if op == ca.OP_DIV:
+        lo, hi = _inv(c, d)
+        return _mul(a, b, lo, hi)
+    if op == ca.OP_FMIN:
+        return np.minimum(a, c), np.minimum(b, d)
+    if op == ca.OP_FMAX:
+        return np.maximum(a, c), np.maximum(b, d)
+    if op in (ca.OP_POW, ca.OP_CONSTPOW):
+        exact_int = (c == d) & (np.round(c) == c) & (np.abs(c) < 64)
+        if np.all(exact_int):
+            out_lo, out_hi = np.empty_like(a), np.empty_like(a)
+            for k in np.unique(c):
+                sel = c == k
+                lo, hi = _intpow(a[sel], b[sel], int(k))
+                out_lo[sel], out_hi[sel] = lo, hi
+            return out_lo, out_hi
+        # x^y = exp(y log x), x > 0
+        la, lb = _UNARY[ca.OP_LOG](a, b)
+        pl, ph = _mul(la, lb, c, d)
+        return _monotone(np.exp, pl, ph)
+    raise ModelError(f"interval evaluation does not support the CasADi operation {op}")
+
+
+@dataclass(frozen=True, eq=False)
+class IntervalFunction:
+    """A CasADi SX function of one scalar input, evaluated on intervals.
+
+    ``fun(s) -> [outputs]`` with dense outputs; ``jac`` is the same function's derivative.
+    """
+
+    fun: ca.Function
+
+    def __post_init__(self) -> None:
+        if self.fun.n_in() != 1 or self.fun.nnz_in(0) != 1:
+            raise ModelError("an interval function takes exactly one scalar input")
+        if not self.fun.is_a("SXFunction"):
+            raise ModelError("interval evaluation needs an SX function (expand the model)")
+
+    def natural(self, lo: Array, hi: Array) -> list[tuple[Array, Array]]:
+        """The natural interval extension on each [lo_k, hi_k]: per output (lo, hi) of shape (K, nnz)."""
+        f = self.fun
+        lo = np.atleast_1d(np.asarray(lo, dtype=np.float64))
+        hi = np.atleast_1d(np.asarray(hi, dtype=np.float64))
+        work_lo: dict[int, Array] = {}
+        work_hi: dict[int, Array] = {}
+        outs = [
+            (np.zeros((lo.size, f.nnz_out(i))), np.zeros((lo.size, f.nnz_out(i))))
+            for i in range(f.n_out())
+        ]
+        for k in range(f.n_instructions()):
+            op = f.instruction_id(k)
+            ins = f.instruction_input(k)
+            res = f.instruction_output(k)
+            if op == ca.OP_CONST:
+                const = float(f.instruction_constant(k))
+                work_lo[res[0]] = np.full(lo.shape, const)
+                work_hi[res[0]] = np.full(lo.shape, const)
+            elif op == ca.OP_INPUT:
+                work_lo[res[0]], work_hi[res[0]] = lo, hi
+            elif op == ca.OP_OUTPUT:
+                o_lo, o_hi = outs[res[0]]
+                o_lo[:, res[1]] = work_lo[ins[0]]
+                o_hi[:, res[1]] = work_hi[ins[0]]
+            elif op == ca.OP_ASSIGN:
+                work_lo[res[0]], work_hi[res[0]] = work_lo[ins[0]], work_hi[ins[0]]
+            elif op in _UNARY:
+                work_lo[res[0]], work_hi[res[0]] = _UNARY[op](work_lo[ins[0]], work_hi[ins[0]])
+            else:
+                a, b = work_lo[ins[0]], work_hi[ins[0]]
+                c, d = work_lo[ins[1]], work_hi[ins[1]]
+                work_lo[res[0]], work_hi[res[0]] = _binary(op, a, b, c, d)
+        return outs
+
+
+def to_enclosure(lo: Array, hi: Array) -> Enclosure:
+    """Midpoint-radius form of an interval matrix (radius rounded up)."""
+    mid = 0.5 * (lo + hi)
+    rad = np.maximum(hi - mid, mid - lo)
+    rad = rad * (1.0 + 4.0 * 2.0**-52) + 2.0**-52 * np.abs(mid) + 1e-300
+    return Enclosure(mid, rad)

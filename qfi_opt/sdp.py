@@ -1,0 +1,205 @@
+"""Many instances of one parametrised cvxpy problem solved in a single Clarabel call.
+
+A problem is formulated once in cvxpy with ``Parameter`` data (DPP). Its Clarabel data (A, b, c)
+are affine in the parameter values, so the affine map is read off cvxpy's own
+``get_problem_data`` at the zero and unit parameter vectors, once per problem shape. N instances
+then become one block-diagonal conic problem, solved by one Clarabel call; the solution of each
+block is mapped back to the cvxpy variables by a linear map calibrated with cvxpy's
+``unpack_results``. When the joint solve does not end as ``Solved``, every block is solved on
+its own, so each instance gets its own status.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import Any
+
+import clarabel
+import cvxpy as cp
+import numpy as np
+import scipy.sparse as sp
+from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import dims_to_solver_cones
+from numpy.typing import NDArray
+
+__all__ = ["BatchResult", "BatchSDP", "run_clarabel"]
+
+Array = NDArray[np.float64]
+
+#: Clarabel settings used for every solve (its defaults, written out so reports can show them).
+CLARABEL_SETTINGS: dict[str, Any] = {
+    "tol_gap_abs": 1e-8,
+    "tol_gap_rel": 1e-8,
+    "tol_feas": 1e-8,
+    "max_iter": 200,
+}
+
+
+def run_clarabel(q: Array, A: sp.csc_matrix, b: Array, cones: list[Any]) -> Any:
+    """One Clarabel solve of min q'x s.t. b - A x in cones (the single seam to the solver)."""
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    for key, val in CLARABEL_SETTINGS.items():
+        setattr(settings, key, val)
+    n = A.shape[1]
+    try:
+        solver = clarabel.DefaultSolver(sp.csc_matrix((n, n)), q, A, b, cones, settings)
+        return solver.solve()
+    except Exception as exc:  # Clarabel raises on malformed or non-finite data
+        return SimpleNamespace(
+            status=f"SolverException ({exc})", x=np.full(n, np.nan), iterations=0, solve_time=0.0
+        )
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """Per-instance statuses, the solved variables (stacked), and Clarabel's iteration counts."""
+
+    status: list[str]
+    values: dict[str, Array]
+    iterations: int
+    solve_time: float
+
+    @property
+    def ok(self) -> NDArray[np.bool_]:
+        return np.array([s == "Solved" for s in self.status], dtype=bool)
+
+
+class BatchSDP:
+    """A cvxpy problem with Parameters, solvable for a stack of parameter values at once.
+
+    Parameters
+    ----------
+    problem : cvxpy.Problem
+        DPP-compliant, parameters without sign attributes.
+    params : sequence of cvxpy.Parameter
+        The data, in the order ``solve`` takes them.
+    outputs : mapping name -> cvxpy.Variable
+        The variables to return.
+    """
+
+    def __init__(
+        self, problem: cp.Problem, params: Sequence[cp.Parameter], outputs: dict[str, cp.Variable]
+    ):
+        if not problem.is_dpp():
+            raise ValueError("the problem must be DPP")
+        self.problem = problem
+        self.params = list(params)
+        self.outputs = dict(outputs)
+        self._sizes = [int(p.size) for p in self.params]
+        p = sum(self._sizes)
+        datas = [self._data_at(np.zeros(p))]
+        self._chain, self._inverse = datas[0][1], datas[0][2]
+        datas += [self._data_at(np.eye(p)[k]) for k in range(p)]
+        base = datas[0][0]
+        self.cones = dims_to_solver_cones(base["dims"])
+        self.m, self.nx = base["A"].shape
+        entries: dict[tuple[int, int], int] = {}
+        coo = [sp.coo_matrix(d[0]["A"]) for d in datas]
+        for M in coo:
+            for r, c in zip(M.row.tolist(), M.col.tolist(), strict=True):
+                entries.setdefault((r, c), len(entries))
+        self._rows = np.array([k[0] for k in entries], dtype=np.int64)
+        self._cols = np.array([k[1] for k in entries], dtype=np.int64)
+        vals = np.zeros((p + 1, len(entries)))
+        for j, M in enumerate(coo):
+            idx = [entries[(r, c)] for r, c in zip(M.row.tolist(), M.col.tolist(), strict=True)]
+            np.add.at(vals[j], idx, M.data)
+        self._A0, self._Ak = vals[0], vals[1:] - vals[0]
+        bs = np.array([d[0]["b"] for d in datas])
+        cs = np.array([d[0]["c"] for d in datas])
+        self._b0, self._bk = bs[0], bs[1:] - bs[0]
+        self._c0, self._ck = cs[0], cs[1:] - cs[0]
+        # x -> variables: affine, calibrated through cvxpy's own unpacking
+        self._inverse[-1].solver_options = {}
+        off = self._unpack(np.zeros(self.nx))
+        cols = [self._unpack(np.eye(self.nx)[j]) for j in range(self.nx)]
+        self._out_off = off
+        self._out_map = {k: np.stack([c[k] - off[k] for c in cols], axis=-1) for k in off}
+
+    def _set(self, theta: Array) -> None:
+        k = 0
+        for prm, size in zip(self.params, self._sizes, strict=True):
+            chunk = theta[k : k + size]
+            prm.value = float(chunk[0]) if prm.shape == () else chunk.reshape(prm.shape, order="F")
+            k += size
+
+    def _data_at(self, theta: Array) -> tuple[dict[str, Any], Any, Any]:
+        self._set(theta)
+        data, chain, inverse = self.problem.get_problem_data(cp.CLARABEL)
+        return data, chain, inverse
+
+    def _unpack(self, x: Array) -> dict[str, Array]:
+        sol = SimpleNamespace(
+            x=x,
+            z=np.zeros(self.m),
+            s=np.zeros(self.m),
+            status="Solved",
+            obj_val=0.0,
+            solve_time=0.0,
+            iterations=0,
+        )
+        self.problem.unpack_results(sol, self._chain, self._inverse)
+        return {
+            k: np.ravel(np.asarray(v.value, dtype=np.float64), order="F")
+            for k, v in self.outputs.items()
+        }
+
+    def _theta(self, values: Sequence[Any]) -> Array:
+        """Stack the instances' parameter values as rows, each flattened column-major."""
+        arrays = [np.asarray(v, dtype=np.float64) for v in values]
+        N = max(
+            (
+                a.shape[0]
+                for a, prm in zip(arrays, self.params, strict=True)
+                if a.ndim > len(prm.shape)
+            ),
+            default=1,
+        )
+        rows = []
+        for arr, prm in zip(arrays, self.params, strict=True):
+            nd = len(prm.shape)
+            arr = np.broadcast_to(arr if arr.ndim > nd else arr[None], (N, *prm.shape))
+            rows.append(arr.transpose(0, *range(nd, 0, -1)).reshape(N, -1))
+        return np.hstack(rows)
+
+    def solve(self, *values: Any) -> BatchResult:
+        """Solve one instance per row of the stacked parameter values (same order as ``params``).
+
+        Each value has shape (N, *param.shape) or param.shape (shared by all instances).
+        """
+        theta = self._theta(values)
+        N = theta.shape[0]
+        Av = self._A0[None, :] + theta @ self._Ak
+        bv = self._b0[None, :] + theta @ self._bk
+        cv = self._c0[None, :] + theta @ self._ck
+        X, status, iters, time = self._solve_blocks(Av, bv, cv)
+        values_out = {
+            k: (X @ M.T + self._out_off[k]).reshape(N, *self.outputs[k].shape, order="F")
+            if self.outputs[k].shape
+            else (X @ M.T + self._out_off[k]).reshape(N)
+            for k, M in self._out_map.items()
+        }
+        return BatchResult(status, values_out, iters, time)
+
+    def _solve_blocks(self, Av: Array, bv: Array, cv: Array) -> tuple[Array, list[str], int, float]:
+        N = Av.shape[0]
+        rows = (self._rows[None, :] + self.m * np.arange(N)[:, None]).ravel()
+        cols = (self._cols[None, :] + self.nx * np.arange(N)[:, None]).ravel()
+        A = sp.csc_matrix((Av.ravel(), (rows, cols)), shape=(self.m * N, self.nx * N))
+        sol = run_clarabel(cv.ravel(), A, bv.ravel(), self.cones * N)
+        status = str(sol.status)
+        if status == "Solved" or N == 1:
+            X = np.asarray(sol.x, dtype=np.float64).reshape(N, self.nx)
+            return X, [status] * N, int(sol.iterations), float(sol.solve_time)
+        X = np.zeros((N, self.nx))
+        statuses = []
+        iters, time = int(sol.iterations), float(sol.solve_time)
+        for i in range(N):
+            Xi, st, it, tm = self._solve_blocks(Av[i : i + 1], bv[i : i + 1], cv[i : i + 1])
+            X[i] = Xi[0]
+            statuses.append(st[0])
+            iters += it
+            time += tm
+        return X, statuses, iters, time
