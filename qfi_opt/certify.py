@@ -142,6 +142,32 @@ class DecayBounds:
             tuple(o if t else s for s, o, t in zip(self.method, other.method, take, strict=True)),
         )
 
+    def merge(self, idx: NDArray[np.intp], other: DecayBounds) -> DecayBounds:
+        """These bounds with entries ``idx`` replaced by ``other`` where it is better."""
+        sub = DecayBounds(
+            self.M[idx],
+            self.beta[idx],
+            self.P[idx],
+            self.margin[idx],
+            self.p_min[idx],
+            self.verified[idx],
+            tuple(self.method[i] for i in idx),
+        ).better(other)
+        M, beta, P = self.M.copy(), self.beta.copy(), self.P.copy()
+        margin, p_min, ver = self.margin.copy(), self.p_min.copy(), self.verified.copy()
+        methods = list(self.method)
+        M[idx], beta[idx], P[idx], margin[idx], p_min[idx], ver[idx] = (
+            sub.M,
+            sub.beta,
+            sub.P,
+            sub.margin,
+            sub.p_min,
+            sub.verified,
+        )
+        for j, i in enumerate(idx):
+            methods[i] = sub.method[j]
+        return DecayBounds(M, beta, P, margin, p_min, ver, tuple(methods))
+
     @staticmethod
     def single(
         M: float, beta: float, P: Array, margin: float, p_min: float, verified: bool, method: str
@@ -246,95 +272,102 @@ def lyapunov_many(F: Array) -> Array:
     return np.where(np.isfinite(P), 0.5 * (P + P.transpose(0, 2, 1)), np.nan)
 
 
+def _search(value: Any, grid: Array, steps: int, lo_end: float, hi_end: float) -> None:
+    """Lockstep 1-D search of a per-instance objective: scan ``grid`` (shared by all instances),
+    then ``steps`` golden-section steps in each instance's bracket around its best grid value.
+
+    ``value(x)`` takes one abscissa per instance and returns the objectives; it keeps the best
+    candidate itself (so nothing is evaluated twice on purpose).
+    """
+    vals = np.array([value(np.full(value.size, g)) for g in grid])
+    if steps == 0:
+        return
+    k = np.argmin(vals, axis=0)
+    lo = np.where(k > 0, grid[np.maximum(k - 1, 0)], lo_end)
+    hi = np.where(k + 1 < grid.size, grid[np.minimum(k + 1, grid.size - 1)], hi_end)
+    a, b = hi - _GOLD * (hi - lo), lo + _GOLD * (hi - lo)
+    fa, fb = value(a), value(b)
+    for _ in range(steps):  # one new point per step and instance
+        left = fa < fb
+        hi, lo = np.where(left, b, hi), np.where(left, lo, a)
+        new_a = np.where(left, hi - _GOLD * (hi - lo), b)
+        new_b = np.where(left, a, lo + _GOLD * (hi - lo))
+        fp = value(np.where(left, new_a, new_b))
+        fa, fb = np.where(left, fp, fb), np.where(left, fa, fp)
+        a, b = new_a, new_b
+
+
+#: Decay-rate search: beta = theta * s, theta on this grid in (0, 1), then golden steps.
+_THETA_GRID = np.array([0.05, 0.2, 0.4, 0.6, 0.75, 0.87, 0.95, 0.99])
+_THETA_STEPS = 14
+#: A "coarse" search runs the full one at this many anchors and interpolates their best theta.
+_ANCHORS = 3
+
+
+class _DecaySearch:
+    """The decay-rate LMI at beta = theta s for a stack, keeping each instance's best P."""
+
+    def __init__(self, F: Array, s: Array):
+        self.F, self.s, self.size = F, s, F.shape[0]
+        self.est = np.full(self.size, np.inf)
+        self.theta = np.full(self.size, np.nan)
+        self.P = np.broadcast_to(np.eye(F.shape[1]), F.shape).copy()
+
+    def __call__(self, theta: Array) -> Array:
+        res = lmi.decay_lmi(self.F, theta * self.s)
+        P = res.values["P"]
+        beta, M = _estimate(self.F, P)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            r = np.where(res.ok & (beta < 0), M / np.abs(beta), np.inf)
+        r = np.where(np.isfinite(r), r, np.inf)
+        better = r < self.est
+        self.est[better], self.P[better], self.theta[better] = r[better], P[better], theta[better]
+        return r
+
+
 def decay_bounds(F: Enclosure, *, search: Search = "full") -> DecayBounds:
     """(M, beta) with ||exp(F_k t)|| <= M_k e^{beta_k t}, M / |beta| as small as found, proven.
 
     Candidates: P = I (proves M = 1 when the symmetric part of F is negative definite; optimal
-    when it proves beta = the spectral abscissa s), and the decay-rate LMI at beta = theta s for
-    theta in (0, 1). ``search``: "full" scans 8 values of theta and refines by golden section
-    (14 steps); "coarse" tries 4 values; "none" only P = I. The search ranks candidates by float
-    estimates; only the best ones are verified rigorously. Matrices that are not Hurwitz come back
-    with ``verified`` False.
+    when it proves beta = the spectral abscissa s), the Lyapunov equation's P (F'P + PF = -I),
+    and the decay-rate LMI at beta = theta s for theta in (0, 1). ``search``: "full" scans 8
+    values of theta and refines by golden section (14 steps); "coarse" runs the full search at
+    3 anchors of the stack and one LMI solve per instance at the anchors' interpolated best
+    theta; "none" only P = I and the Lyapunov P. The search ranks candidates by float estimates;
+    the best is verified rigorously. Matrices that are not Hurwitz come back unverified.
     """
     N, n, _ = F.mid.shape
     s = _abscissa(F.mid)
     best = verify_decay(F, np.broadcast_to(np.eye(n), (N, n, n)).copy(), "identity")
-    need = (s < 0) & ~(best.verified & (best.ratio <= (1.0 + 1e-6) / np.abs(s)))
-    if not need.any():
+
+    def unfinished() -> NDArray[np.bool_]:
+        return (s < 0) & ~(best.verified & (best.ratio <= (1.0 + 1e-6) / np.abs(s)))
+
+    if not unfinished().any():
         return best
     # the Lyapunov equation's P: a certificate even where the LMI solver struggles
     P_lyap = lyapunov_many(F.mid)
-    good = np.isfinite(P_lyap).all(axis=(1, 2))
-    P_lyap[~good] = np.eye(n)
+    P_lyap[~np.isfinite(P_lyap).all(axis=(1, 2))] = np.eye(n)
     best = best.better(verify_decay(F, P_lyap, "Lyapunov equation"))
-    need = (s < 0) & ~(best.verified & (best.ratio <= (1.0 + 1e-6) / np.abs(s)))
-    if search == "none" or not need.any():
+    idx = np.flatnonzero(unfinished())
+    if search == "none" or idx.size == 0:
         return best
-    idx = np.flatnonzero(need)
-    Fm = F.mid[idx]
-    sk = s[idx]
-    est_best = np.full(idx.size, np.inf)
-    P_best = np.broadcast_to(np.eye(n), (idx.size, n, n)).copy()
-
-    def value(theta: Array) -> Array:
-        res = lmi.decay_lmi(Fm, theta * sk)
-        P = res.values["P"]
-        beta, M = _estimate(Fm, P)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            r = np.where(res.ok & (beta < 0), M / np.abs(beta), np.inf)
-        r = np.where(np.isfinite(r), r, np.inf)
-        better = r < est_best
-        est_best[better] = r[better]
-        P_best[better] = P[better]
-        return r
-
-    grid = (
-        [0.05, 0.2, 0.4, 0.6, 0.75, 0.87, 0.95, 0.99]
-        if search == "full"
-        else [0.3, 0.6, 0.85, 0.97]
-    )
-    vals = np.array([value(np.full(idx.size, t)) for t in grid])
-    if search == "full":
-        k = np.argmin(vals, axis=0)
-        g = np.array(grid)
-        lo = np.where(k > 0, g[np.maximum(k - 1, 0)], 0.0)
-        hi = np.where(k + 1 < g.size, g[np.minimum(k + 1, g.size - 1)], 0.999)
-        a, b = hi - _GOLD * (hi - lo), lo + _GOLD * (hi - lo)
-        fa, fb = value(a), value(b)
-        for _ in range(14):  # golden section, one new point per step
-            left = fa < fb
-            hi = np.where(left, b, hi)
-            lo = np.where(left, lo, a)
-            new_a = np.where(left, hi - _GOLD * (hi - lo), b)
-            new_b = np.where(left, a, lo + _GOLD * (hi - lo))
-            probe = np.where(left, new_a, new_b)
-            fp = value(probe)
-            fa, fb = np.where(left, fp, fb), np.where(left, fa, fp)
-            a, b = new_a, new_b
-    cand = verify_decay(Enclosure(F.mid[idx], F.rad[idx]), P_best, "decay-rate LMI")
-    sub = DecayBounds(
-        best.M[idx],
-        best.beta[idx],
-        best.P[idx],
-        best.margin[idx],
-        best.p_min[idx],
-        best.verified[idx],
-        tuple(best.method[i] for i in idx),
-    ).better(cand)
-    M, beta, P = best.M.copy(), best.beta.copy(), best.P.copy()
-    margin, p_min, ver = best.margin.copy(), best.p_min.copy(), best.verified.copy()
-    methods = list(best.method)
-    M[idx], beta[idx], P[idx], margin[idx], p_min[idx], ver[idx] = (
-        sub.M,
-        sub.beta,
-        sub.P,
-        sub.margin,
-        sub.p_min,
-        sub.verified,
-    )
-    for j, i in enumerate(idx):
-        methods[i] = sub.method[j]
-    return DecayBounds(M, beta, P, margin, p_min, ver, tuple(methods))
+    run = _DecaySearch(F.mid[idx], s[idx])
+    if search == "full" or idx.size <= 2 * _ANCHORS:
+        _search(run, _THETA_GRID, _THETA_STEPS, 0.0, 0.999)
+    else:
+        anchors = np.unique(np.linspace(0, idx.size - 1, _ANCHORS).round().astype(int))
+        probe = _DecaySearch(run.F[anchors], run.s[anchors])
+        _search(probe, _THETA_GRID, _THETA_STEPS, 0.0, 0.999)
+        ok = np.isfinite(probe.theta)
+        theta = (
+            np.interp(np.arange(idx.size), anchors[ok], probe.theta[ok])
+            if ok.any()
+            else np.full(idx.size, 0.6)
+        )
+        run(theta)
+    cand = verify_decay(Enclosure(F.mid[idx], F.rad[idx]), run.P, "decay-rate LMI")
+    return best.merge(idx, cand)
 
 
 def decay_bound(F_enc: Enclosure, *, search: bool = True) -> DecayBound:
@@ -363,13 +396,45 @@ class Ellipsoids:
     rate: Array
 
 
-def ellipsoid_bounds(
-    Acl: Enclosure, n: int, rate_max: Array, *, search: Search = "full"
-) -> Ellipsoids:
+def ellipsoid_Q(F: Array, lam: Array, n: int) -> Array:
+    """The smallest Q of the invariant-ellipsoid LMI of z' = F z + G d at rate lam, G = [0; -I].
+
+    Q >> 0 with [[F Q + Q F' + lam Q, G], [G', -lam I]] << 0 makes V = z'Q^-1 z satisfy
+    V' <= -lam (V - ||d||^2) (S-procedure), so ||x|| <= sqrt(lambda_max(Q_xx)) ultimately for
+    ||d|| <= 1. By the Schur complement the LMI reads (F + lam/2) Q + Q (F + lam/2)' + G G'/lam
+    << 0, whose solutions all dominate the Lyapunov equation's solution: solving
+    (F + lam/2) Q + Q (F + lam/2)' = -(G G' + eps I)/lam (eps = 1e-8, for strictness) gives the
+    LMI's optimum at this rate in closed form. Stacks: F (N, nz, nz), lam (N,).
+    """
+    N, nz, _ = F.shape
+    nw = nz - n
+    G = np.vstack([np.zeros((n, nw)), -np.eye(nw)])
+    Ft = F + 0.5 * lam[:, None, None] * np.eye(nz)
+    C = -(G @ G.T + 1e-8 * np.eye(nz))[None] / lam[:, None, None]
+    eye = np.eye(nz)
+    op = (np.einsum("ij,nkl->nikjl", eye, Ft) + np.einsum("nij,kl->nikjl", Ft, eye)).reshape(
+        N, nz * nz, nz * nz
+    )
+    with np.errstate(all="ignore"):
+        try:
+            Q = np.linalg.solve(op, C.transpose(0, 2, 1).reshape(N, nz * nz, 1))
+        except np.linalg.LinAlgError:
+            return np.full((N, nz, nz), np.nan)
+    Q = Q.reshape(N, nz, nz).transpose(0, 2, 1)
+    return 0.5 * (Q + Q.transpose(0, 2, 1))
+
+
+#: Ellipsoid search: lam = rate * g on this (log-spaced) grid in (0, 2), then golden steps.
+_LAM_GRID = np.log(np.geomspace(0.02, 1.98, 9))
+_LAM_STEPS = 12
+
+
+def ellipsoid_bounds(Acl: Enclosure, n: int, *, search: Search = "full") -> Ellipsoids:
     """The invariant-ellipsoid state bound of z' = Acl z + G dw/dt, ||dw/dt|| <= 1, G = [0; -I].
 
-    lam is searched in (0, 2 rate_max) (log scale: 9 values and 10 golden steps for "full", 4 for
-    "coarse"); the best candidate is verified rigorously: Q > 0 and
+    lam is searched in (0, 2 |s|), s the spectral abscissa of Acl (log scale: 9 values and 12
+    golden steps; "coarse" is the same, the Lyapunov solves are cheap), Q from
+    :func:`ellipsoid_Q`; the best candidate is verified rigorously: Q > 0 and
     -[[Acl Q + Q Acl' + lam Q, G], [G', -lam I]] > 0 for every Acl in the enclosure.
     """
     N, nz, _ = Acl.mid.shape
@@ -377,41 +442,33 @@ def ellipsoid_bounds(
     gain = np.full(N, np.inf)
     Q_best = np.broadcast_to(np.eye(nz), (N, nz, nz)).copy()
     lam_best = np.full(N, np.nan)
-    if search == "none":
+    s = _abscissa(Acl.mid)
+    if search == "none" or not (s < 0).any():
         return Ellipsoids(gain, Q_best, lam_best)
     est = np.full(N, np.inf)
+    rate = np.where(s < 0, -s, 1.0)
 
     def value(loglam: Array) -> Array:
-        lam = np.exp(loglam)
-        res = lmi.ellipsoid_lmi(Acl.mid, lam, n)
-        t = np.where(res.ok, res.values["t"], np.inf)
-        t = np.where(np.isfinite(t) & (t > 0), t, np.inf)
+        lam = rate * np.exp(loglam)
+        Q = ellipsoid_Q(Acl.mid, lam, n)
+        with np.errstate(invalid="ignore"):
+            lam_Q = np.linalg.eigvalsh(np.where(np.isfinite(Q), Q, 0.0))
+            t = np.where(
+                np.isfinite(Q).all(axis=(1, 2)) & (lam_Q[:, 0] > 0),
+                np.linalg.eigvalsh(Q[:, :n, :n])[:, -1],
+                np.inf,
+            )
+        t = np.where(s < 0, t, np.inf)
         better = t < est
-        est[better] = t[better]
-        Q_best[better] = res.values["Q"][better]
-        lam_best[better] = lam[better]
+        est[better], Q_best[better], lam_best[better] = t[better], Q[better], lam[better]
         return t
 
-    base = np.log(rate_max)
-    grid = np.log(np.geomspace(0.02, 1.9, 9)) if search == "full" else np.log([0.1, 0.4, 0.8, 1.4])
-    vals = np.array([value(base + g) for g in grid])
-    if search == "full":
-        k = np.argmin(vals, axis=0)
-        lo, hi = base + grid[np.maximum(k - 1, 0)], base + grid[np.minimum(k + 1, grid.size - 1)]
-        a, b = hi - _GOLD * (hi - lo), lo + _GOLD * (hi - lo)
-        fa, fb = value(a), value(b)
-        for _ in range(10):
-            left = fa < fb
-            hi, lo = np.where(left, b, hi), np.where(left, lo, a)
-            new_a = np.where(left, hi - _GOLD * (hi - lo), b)
-            new_b = np.where(left, a, lo + _GOLD * (hi - lo))
-            fp = value(np.where(left, new_a, new_b))
-            fa, fb = np.where(left, fp, fb), np.where(left, fa, fp)
-            a, b = new_a, new_b
+    value.size = N  # type: ignore[attr-defined]
+    _search(value, _LAM_GRID, _LAM_STEPS, math.log(0.005), math.log(1.999))
     ok = np.isfinite(lam_best)
     if ok.any():
         idx = np.flatnonzero(ok)
-        Q = 0.5 * (Q_best[idx] + Q_best[idx].transpose(0, 2, 1))
+        Q = Q_best[idx]
         lam = lam_best[idx]
         Qe = exact(Q)
         A = Enclosure(Acl.mid[idx], Acl.rad[idx])
@@ -427,7 +484,6 @@ def ellipsoid_bounds(
         proven = is_positive_definite(Enclosure(-mid, rad)) & (min_eig_lower(Q) > 0)
         bound = np.sqrt(np.maximum(max_eig_upper(Q[:, :n, :n]), 0.0)) * _UP
         gain[idx] = np.where(proven, bound, np.inf)
-        Q_best[idx] = Q
     return Ellipsoids(gain, Q_best, np.where(np.isfinite(gain), lam_best, np.nan))
 
 
@@ -483,10 +539,7 @@ def certify_arrays(
         mid[:, :n, :n], rad[:, :n, :n] = AK.mid, AK.rad
         mid[:, :n, n:], rad[:, :n, n:] = BKw.mid, BKw.rad
         mid[:, n:, n:], rad[:, n:, n:] = F.mid, F.rad
-        rate = np.where(
-            obs.verified & cl.verified, np.minimum(np.abs(obs.beta), np.abs(cl.beta)), 1.0
-        )
-        ell = ellipsoid_bounds(Enclosure(mid, rad), n, rate, search=search)
+        ell = ellipsoid_bounds(Enclosure(mid, rad), n, search=search)
     else:
         ell = Ellipsoids(
             np.full(N, np.inf), np.zeros((N, n + Bw.shape[2], n + Bw.shape[2])), np.full(N, np.nan)

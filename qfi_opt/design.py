@@ -129,7 +129,7 @@ class Design:
         }
 
 
-def _spd(value: ArrayLike, name: str, size: int, *, definite: bool) -> Array:
+def check_weight(value: ArrayLike, name: str, size: int, *, definite: bool) -> Array:
     M = as_matrix(value, name, (size, size))
     if not np.allclose(M, M.T, rtol=1e-12, atol=1e-14 * max(1.0, float(np.abs(M).max()))):
         raise InputError(f"{name} must be symmetric; got {M.tolist()}")
@@ -188,7 +188,7 @@ def lqr_many(A: Array, B: Array, Q: Array, R: Array) -> tuple[Array, Array]:
     :func:`lqr`; a plant whose batched answer does not is recomputed by :func:`lqr` (which raises
     with its own message).
     """
-    N, n, m = B.shape
+    N, n, _ = B.shape
     Rinv = np.linalg.inv(R)
     Bt = B.transpose(0, 2, 1)
     S = B @ Rinv @ Bt
@@ -300,8 +300,8 @@ def design(
     ):
         if val is not None and not (np.isfinite(val) and val > 0):
             raise InputError(f"{name} must be a positive finite number; got {val}")
-    Qm = None if Q is None else _spd(Q, "Q", n, definite=False)
-    Rm = None if R is None else _spd(R, "R", m, definite=True)
+    Qm = None if Q is None else check_weight(Q, "Q", n, definite=False)
+    Rm = None if R is None else check_weight(R, "R", m, definite=True)
     Km = None if K is None else as_matrix(K, "K", (m, n))
     Lm = None if L is None else as_matrix(L, "L", (nw, n))
     if Km is None and (K_method == "lqr" or state_decay is None) and (Qm is None or Rm is None):

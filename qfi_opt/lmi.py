@@ -223,18 +223,31 @@ def ellipsoid_lmi(F: Array, lam: Array, n: int) -> BatchResult:
     return _ellipsoid_template(n, nw).solve(F, lam, DELTA * _scale(F))
 
 
-def common_lyapunov(mats: Sequence[Array], beta: float) -> Array:
-    """One P >= I with M'P + PM <= 2 beta P - delta I for every M, cond(P) smallest."""
+def common_lyapunov(mats: Sequence[Array], betas: Sequence[float]) -> list[Array | None]:
+    """For each beta: one P >= I with M'P + PM <= 2 beta P - delta I for every M, cond(P) smallest.
+
+    Built once (beta is a cvxpy Parameter, so later solves reuse the compiled problem); returns
+    None for a beta whose LMI was not solved.
+    """
     nz = mats[0].shape[0]
     P, t = cp.Variable((nz, nz), symmetric=True), cp.Variable()
+    beta = cp.Parameter()
     eye = np.eye(nz)
     delta = DELTA * float(max(1.0, max(np.abs(M).max() for M in mats)))
     cons = [P >> eye, P << t * eye]
     cons += [_sym(M.T @ P + P @ M - 2 * beta * P) << -delta * eye for M in mats]
     prob = cp.Problem(cp.Minimize(t), cons)
-    _solve_plain(prob, f"common Lyapunov LMI (beta = {beta:.4g})")
-    Pv = np.asarray(P.value, dtype=np.float64)
-    return 0.5 * (Pv + Pv.T)
+    out: list[Array | None] = []
+    for b in betas:
+        beta.value = float(b)
+        try:
+            _solve_plain(prob, f"common Lyapunov LMI (beta = {b:.4g})")
+        except (InfeasibleError, SolverError):
+            out.append(None)
+            continue
+        Pv = np.asarray(P.value, dtype=np.float64)
+        out.append(0.5 * (Pv + Pv.T))
+    return out
 
 
 def common_observer_gain(Bw: Array, decay: float) -> Array:

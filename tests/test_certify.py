@@ -407,13 +407,12 @@ def test_corrupted_decay_lmi_answers_never_verify_a_wrong_bound(
 @pytest.mark.parametrize("factor", [0.5, 0.9, 0.999])
 def test_shrunk_ellipsoid_is_rejected(monkeypatch, scalar_design, factor):
     # a Q smaller than the LMI's would give a state bound below the true worst case
-    original = lmi_module.ellipsoid_lmi
+    original = certify_module.ellipsoid_Q
 
-    def ellipsoid_lmi(F, lam, n):
-        res = original(F, lam, n)
-        return dataclasses.replace(res, values={**res.values, "Q": factor * res.values["Q"]})
+    def ellipsoid_Q(F, lam, n):
+        return factor * original(F, lam, n)
 
-    monkeypatch.setattr(lmi_module, "ellipsoid_lmi", ellipsoid_lmi)
+    monkeypatch.setattr(certify_module, "ellipsoid_Q", ellipsoid_Q)
     c = certify(scalar_design, alpha=1.0)
     worst = 4.0 / SQRT17  # the reachable worst case of example 5.1 (test_example_5_1_state_bounds)
     assert c.state_bounds["ellipsoid"] == math.inf or c.state_bounds["ellipsoid"] >= worst
@@ -425,12 +424,12 @@ def test_inaccurate_solver_answers_are_not_used(
     clarabel_status, scalar_design, nonnormal_design, check_envelope, status
 ):
     clarabel_status(status)
-    # example 5.1 needs no LMI for M and beta (P = 1 proves them); the ellipsoid needs one
+    # example 5.1 needs no solver: P = 1 proves M and beta, and the invariant ellipsoid's optimum
+    # at each rate is the solution of a Lyapunov equation
     c = certify(scalar_design, alpha=1.0)
     assert c.verified and c.observer.method == "identity"
-    assert c.state_bounds["ellipsoid"] == math.inf and c.ellipsoid_Q is None
-    assert any("ellipsoid LMI gave no verified bound" in n for n in c.notes)
-    assert math.isfinite(c.state_bound)  # the cascade bound needs no solver
+    assert c.state_bounds["ellipsoid"] >= 4.0 / SQRT17  # the reachable worst case
+    assert math.isfinite(c.state_bound)
     # the non-normal observer: no LMI answer may be used; only the solver-free Lyapunov-equation
     # candidate can still prove something, and what it proves holds
     c = certify(nonnormal_design, alpha=1.0)

@@ -1,0 +1,770 @@
+"""Gain scheduling across a parameter (the vehicle's speed): certified between grid points.
+
+:func:`schedule` designs and certifies the QFI law at every grid point in bulk (A, B, Bw in one
+CasADi call, LQR by one batched Riccati computation, the LMIs as one block-diagonal Clarabel
+problem each, every answer re-verified). :meth:`Schedule.gains_at` gives the gains to deploy at
+any value in the range:
+
+* K and L linearly interpolated in the parameter between neighbouring grid points;
+* Kw evaluated exactly from the plant at that value, Kw(v) = -B(v)^+ Bw(v), so that
+  B(v) Kw(v) + Bw(v) = 0 at every speed.
+
+**Between grid points.** For every grid interval the schedule proves that A(v) + B(v) K(v) and
+-L(v) Bw(v) are Hurwitz for *every* v in it, with the gains ``gains_at`` returns, and gives the
+Theorem 1 bound and the state bound valid on the whole interval. The matrices are enclosed over
+the interval by interval arithmetic on the model's own CasADi expressions (mean-value form, see
+:mod:`qfi_opt.interval`); a Lyapunov matrix (from the neighbouring grid points' certificates, or
+the Lyapunov equation at the interval's centre) is then verified against the whole enclosure with
+the rigorous checks of :mod:`qfi_opt.verify`. An interval that fails is bisected, up to
+``depth`` times; one that still fails is reported as not certified, with the reason.
+
+**Time-varying speed.** A common quadratic Lyapunov function V = z'Pz of the closed loop (15),
+z = [x; e], verified on every interval's enclosure, proves exponential stability and the
+ultimate bounds ||x||, ||e|| <= alpha M_z / |beta_z| for any speed trajectory v(t) in the range:
+arbitrarily fast when the observer uses the rate correction -dL/dt x (the scheduled
+simulation does; dL/dt = L'(v) dv/dt with v and dv/dt measured) or a constant L, and for
+|dv/dt| <= ``rate_bound`` otherwise, the term L'(v) dv/dt x of the error dynamics being enclosed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import casadi as ca
+import numpy as np
+import scipy.linalg
+from numpy.typing import ArrayLike, NDArray
+
+from . import lmi
+from .certify import CertificateArrays, DecayBounds, certify_arrays, verify_decay
+from .design import Design, check_weight, lqr_many
+from .errors import AssumptionError, InputError
+from .interval import IntervalFunction, to_enclosure
+from .plant import MATCH_RTOL, AssumptionCheck, LinearPlant, check_stabilizable
+from .symbolic import SymbolicPlant
+from .verify import Enclosure, norm2_upper
+
+__all__ = ["IntervalCertificate", "Schedule", "TimeVaryingCertificate", "schedule"]
+
+Array = NDArray[np.float64]
+
+_U = 2.0**-53
+
+
+@dataclass(frozen=True)
+class IntervalCertificate:
+    """What is proven for every frozen v in [lo, hi] with the interpolated gains.
+
+    ``error_gain`` = max M / |beta| of -L(v) Bw(v) over the interval's pieces (the Theorem 1 bound
+    per unit alpha); ``state_gain`` the cascade state bound per unit alpha; ``beta``/``beta0`` the
+    worst certified decay rates of -L Bw and A + B K; ``pieces`` how many sub-intervals the proof
+    needed.
+    """
+
+    lo: float
+    hi: float
+    verified: bool
+    pieces: int
+    beta: float
+    beta0: float
+    error_gain: float
+    state_gain: float
+    reason: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass(frozen=True)
+class TimeVaryingCertificate:
+    """A common Lyapunov function V = z'Pz of (15), z = [x; e], for every v(t) in the range.
+
+    Valid for any speed trajectory when ``rate_bound`` is None (rate-corrected or constant
+    observer), else for |dv/dt| <= rate_bound. ||z(t)|| <= M e^{beta t} ||z(0)|| +
+    alpha M / |beta| (1 - e^{beta t}); ``bound_gain`` = M / |beta|.
+    """
+
+    verified: bool
+    M: float
+    beta: float
+    P: Array
+    rate_bound: float | None
+    observer: str
+    reason: str = ""
+
+    @property
+    def bound_gain(self) -> float:
+        return self.M / abs(self.beta) if self.verified and self.beta < 0 else math.inf
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "verified": self.verified,
+            "M": self.M,
+            "beta": self.beta,
+            "P": self.P.tolist(),
+            "rate_bound": self.rate_bound,
+            "observer": self.observer,
+            "bound_gain": self.bound_gain,
+            "reason": self.reason,
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class Schedule:
+    """The QFI law designed and certified over a grid of one parameter.
+
+    Per-point arrays have the grid's length N first: ``K`` (N, m, n), ``Kw`` (N, m, nw), ``L``
+    (N, nw, n), ``M``, ``beta``, ``error_bound``, ``state_bound``, ``verified`` (N,).
+    ``error_gain`` and ``state_gain`` are the bounds per unit alpha (M / |beta| and the state
+    bound at alpha = 1); ``error_bound`` = alpha * error_gain (nan when alpha was not given).
+    """
+
+    model: SymbolicPlant
+    parameter: str
+    grid: Array
+    A: Array
+    B: Array
+    Bw: Array
+    K: Array
+    Kw: Array
+    L: Array
+    Q: Array
+    R: Array
+    alpha: float | None
+    observer: str
+    points: CertificateArrays
+    intervals: tuple[IntervalCertificate, ...]
+    time_varying: TimeVaryingCertificate | None
+    assumptions: tuple[AssumptionCheck, ...] = field(default=())
+
+    # --- per-point figures -----------------------------------------------------------------
+    @property
+    def M(self) -> Array:
+        return self.points.observer.M
+
+    @property
+    def beta(self) -> Array:
+        return self.points.observer.beta
+
+    @property
+    def error_gain(self) -> Array:
+        return self.points.error_gain
+
+    @property
+    def state_gain(self) -> Array:
+        return self.points.state_gain
+
+    @property
+    def error_bound(self) -> Array:
+        return self.points.error_gain * (math.nan if self.alpha is None else self.alpha)
+
+    @property
+    def state_bound(self) -> Array:
+        return self.points.state_gain * (math.nan if self.alpha is None else self.alpha)
+
+    @property
+    def verified(self) -> NDArray[np.bool_]:
+        return self.points.verified
+
+    # --- the whole range --------------------------------------------------------------------
+    @property
+    def certified(self) -> bool:
+        """True only when every grid point and every interval between them is proven."""
+        return bool(self.points.verified.all()) and all(c.verified for c in self.intervals)
+
+    @property
+    def interval_error_gain(self) -> float:
+        """The Theorem 1 bound per unit alpha valid at every v in the range (inf if not proven)."""
+        if not self.certified:
+            return math.inf
+        return max(float(self.points.error_gain.max()), max(c.error_gain for c in self.intervals))
+
+    @property
+    def interval_state_gain(self) -> float:
+        if not self.certified:
+            return math.inf
+        return max(float(self.points.state_gain.max()), max(c.state_gain for c in self.intervals))
+
+    def why_not(self) -> str:
+        """Why the range is not certified ("" when it is)."""
+        bad = [
+            f"{self.parameter} = {v:g}"
+            for v, ok in zip(self.grid, self.points.verified, strict=True)
+            if not ok
+        ]
+        out = []
+        if bad:
+            out.append(
+                "grid points not verified: " + ", ".join(bad[:5]) + (" ..." if len(bad) > 5 else "")
+            )
+        for c in self.intervals:
+            if not c.verified:
+                out.append(f"[{c.lo:g}, {c.hi:g}]: {c.reason}")
+        return "; ".join(out)
+
+    # --- deployment -----------------------------------------------------------------------
+    def _locate(self, v: ArrayLike) -> tuple[Array, NDArray[np.intp], Array]:
+        vv = np.atleast_1d(np.asarray(v, dtype=np.float64))
+        lo, hi = float(self.grid[0]), float(self.grid[-1])
+        if not np.all(np.isfinite(vv)) or np.any(vv < lo) or np.any(vv > hi):
+            bad = vv[~(np.isfinite(vv) & (vv >= lo) & (vv <= hi))][0]
+            raise InputError(
+                f"{self.parameter} = {bad:g} is outside the scheduled range [{lo:g}, {hi:g}]; "
+                f"schedule over a wider grid"
+            )
+        i = np.clip(np.searchsorted(self.grid, vv, side="right") - 1, 0, self.grid.size - 2)
+        s = (vv - self.grid[i]) / (self.grid[i + 1] - self.grid[i])
+        return vv, i, s
+
+    def gains_at(self, v: ArrayLike) -> tuple[Array, Array, Array]:
+        """K, Kw, L to deploy at v (a number, or a 1-D array for stacked gains).
+
+        K and L: linear interpolation in v between the neighbouring grid points; Kw: exact,
+        -B(v)^+ Bw(v) from the model at v.
+        """
+        vv, i, s = self._locate(v)
+        K = self.K[i] + s[:, None, None] * (self.K[i + 1] - self.K[i])
+        L = self.L[i] + s[:, None, None] * (self.L[i + 1] - self.L[i])
+        _, B, Bw = self.model.linearize_many(**{self.parameter: vv})
+        Kw = -np.linalg.pinv(B) @ Bw
+        if np.ndim(v) == 0:
+            return K[0], Kw[0], L[0]
+        return K, Kw, L
+
+    def plant_at(self, v: float) -> LinearPlant:
+        return self.model.linearize(**{self.parameter: float(v)})
+
+    def design_at(self, v: float) -> Design:
+        """The Design deployed at one value of the parameter (for simulation and checks)."""
+        from .plant import matching_gain
+
+        plant = self.plant_at(v)
+        K, Kw, L = self.gains_at(float(v))
+        _, residual = matching_gain(plant)
+        return Design(
+            plant=plant,
+            K=K,
+            Kw=Kw,
+            L=L,
+            Q=self.Q,
+            R=self.R,
+            P=None,
+            K_method="scheduled",
+            L_method="scheduled",
+            state_decay=None,
+            observer_decay=None,
+            matching_residual=residual,
+            matched=residual <= MATCH_RTOL,
+            assumptions=(),
+        )
+
+    def table(self) -> list[dict[str, Any]]:
+        """One row per grid point (plain data)."""
+        rows = []
+        pts = self.points
+        for k, v in enumerate(self.grid):
+            AK = self.A[k] + self.B[k] @ self.K[k]
+            F = -self.L[k] @ self.Bw[k]
+            rows.append(
+                {
+                    "v": float(v),
+                    "K": self.K[k].tolist(),
+                    "Kw": self.Kw[k].tolist(),
+                    "L": self.L[k].tolist(),
+                    "eig_A_BK": [[float(z.real), float(z.imag)] for z in np.linalg.eigvals(AK)],
+                    "eig_minus_L_Bw": [
+                        [float(z.real), float(z.imag)] for z in np.linalg.eigvals(F)
+                    ],
+                    "M": float(pts.observer.M[k]),
+                    "beta": float(pts.observer.beta[k]),
+                    "M0": float(pts.closed_loop.M[k]),
+                    "beta0": float(pts.closed_loop.beta[k]),
+                    "error_bound": float(self.error_bound[k]),
+                    "state_bound": float(self.state_bound[k]),
+                    "error_gain": float(pts.error_gain[k]),
+                    "state_gain": float(pts.state_gain[k]),
+                    "margin_observer": float(pts.observer.margin[k]),
+                    "margin_closed_loop": float(pts.closed_loop.margin[k]),
+                    "verified": bool(pts.verified[k]),
+                }
+            )
+        return rows
+
+
+# --- enclosures of the plant and the gains over intervals -----------------------------------------
+@dataclass(frozen=True, eq=False)
+class _PlantIntervals:
+    """A(v), B(v), Bw(v) and their derivatives in v, as interval functions of v."""
+
+    n: int
+    m: int
+    nw: int
+    value: IntervalFunction
+    derivative: IntervalFunction
+
+    @staticmethod
+    def build(model: SymbolicPlant, parameter: str) -> _PlantIntervals:
+        v = ca.SX.sym(parameter)
+        values = model.values
+        pv = ca.vertcat(
+            *[v if p.name == parameter else ca.SX(values[p.name]) for p in model.parameter_info]
+        )
+        _, A, B, Bw = model.jacobians(pv)
+        out = ca.densify(ca.vertcat(ca.vec(A), ca.vec(B), ca.vec(Bw)))
+        value = IntervalFunction(ca.Function("abw_v", [v], [out]))
+        derivative = IntervalFunction(ca.Function("dabw_v", [v], [ca.densify(ca.jacobian(out, v))]))
+        return _PlantIntervals(model.n, model.m, model.nw, value, derivative)
+
+    def _split(self, lo: Array, hi: Array) -> tuple[Enclosure, Enclosure, Enclosure]:
+        n, m, nw = self.n, self.m, self.nw
+        enc = to_enclosure(lo, hi)
+        K = lo.shape[0]
+
+        def take(a: int, b: int, cols: int) -> Enclosure:
+            return Enclosure(
+                enc.mid[:, a:b].reshape(K, cols, n).transpose(0, 2, 1),
+                enc.rad[:, a:b].reshape(K, cols, n).transpose(0, 2, 1),
+            )
+
+        return (
+            take(0, n * n, n),
+            take(n * n, n * n + n * m, m),
+            take(n * n + n * m, n * (n + m + nw), nw),
+        )
+
+    def at_points(self, c: Array) -> tuple[Enclosure, Enclosure, Enclosure]:
+        lo, hi = self.value.natural(c, c)[0]
+        return self._split(lo, hi)
+
+    def derivatives(self, lo: Array, hi: Array) -> tuple[Enclosure, Enclosure, Enclosure]:
+        dlo, dhi = self.derivative.natural(lo, hi)[0]
+        return self._split(dlo, dhi)
+
+
+def _widen(center: Enclosure, slope: Enclosure, r: Array) -> Enclosure:
+    """center + slope * [-r, r] (the mean-value form), rounded outward."""
+    rr = r[:, None, None]
+    extra = (np.abs(slope.mid) + slope.rad) * rr
+    return Enclosure(center.mid, (center.rad + extra) * (1 + 4 * _U) + 1e-300)
+
+
+def _gain_enclosure(
+    G0: Array, G1: Array, lo: Array, hi: Array, v0: Array, v1: Array
+) -> tuple[Enclosure, Enclosure, Array]:
+    """The linearly interpolated gain over [lo, hi] within [v0, v1]: at the centre, its slope, and r."""
+    c = 0.5 * (lo + hi)
+    r = 0.5 * (hi - lo) * (1 + 4 * _U)
+    h = v1 - v0
+    slope = (G1 - G0) / h[:, None, None]
+    Gc = G0 + ((c - v0) / h)[:, None, None] * (G1 - G0)
+    # rounding of the deployed interpolation K_i + s (K_i+1 - K_i), s = (v - v_i) / h
+    rad = 8 * _U * (np.abs(G0) + np.abs(G1)) + 1e-300
+    return Enclosure(Gc, rad), Enclosure(slope, 8 * _U * np.abs(slope) + 1e-300), r
+
+
+@dataclass(frozen=True)
+class _Pieces:
+    """Sub-intervals [lo, hi] of grid intervals ``seg`` and the enclosures over them."""
+
+    seg: NDArray[np.intp]
+    lo: Array
+    hi: Array
+    AK: Enclosure
+    F: Enclosure
+    Bw: Enclosure
+    dL: Enclosure
+
+
+def _enclose(
+    pi: _PlantIntervals, s: Schedule | _Draft, seg: NDArray[np.intp], lo: Array, hi: Array
+) -> _Pieces:
+    grid = s.grid
+    v0, v1 = grid[seg], grid[seg + 1]
+    c = 0.5 * (lo + hi)
+    Ac, Bc, Bwc = pi.at_points(c)
+    dA, dB, dBw = pi.derivatives(lo, hi)
+    Kc, dK, r = _gain_enclosure(s.K[seg], s.K[seg + 1], lo, hi, v0, v1)
+    Lc, dL, _ = _gain_enclosure(s.L[seg], s.L[seg + 1], lo, hi, v0, v1)
+    K_S = _widen(Kc, dK, r)
+    L_S = _widen(Lc, dL, r)
+    B_S = _widen(Bc, dB, r)
+    Bw_S = _widen(Bwc, dBw, r)
+    AKc = Ac + Bc @ Kc
+    dAK = dA + dB @ K_S + B_S @ dK
+    AK = _widen(AKc, dAK, r)
+    Fc = -(Lc @ Bwc)
+    dF = -(dL @ Bw_S + L_S @ dBw)
+    F = _widen(Fc, dF, r)
+    return _Pieces(seg, lo, hi, AK, F, Bw_S, dL)
+
+
+def _lyapunov_candidates(M: Array) -> Array:
+    """P with M'P + PM = -I at each matrix of the stack (a candidate Lyapunov matrix)."""
+    out = np.empty_like(M)
+    for k in range(M.shape[0]):
+        try:
+            P = scipy.linalg.solve_continuous_lyapunov(M[k].T, -np.eye(M.shape[1]))
+            out[k] = 0.5 * (P + P.T)
+        except (np.linalg.LinAlgError, ValueError):
+            out[k] = np.eye(M.shape[1])
+    return out
+
+
+def _best(F: Enclosure, candidates: list[Array]) -> DecayBounds:
+    """The verified candidate with the smallest M / |beta| for each matrix of the stack."""
+    best: DecayBounds | None = None
+    for P in candidates:
+        cand = verify_decay(F, P)
+        best = cand if best is None else best.better(cand)
+    assert best is not None
+    return best
+
+
+def _certify_intervals(
+    pi: _PlantIntervals, s: _Draft, depth: int
+) -> tuple[list[IntervalCertificate], _Pieces | None]:
+    N = s.grid.size
+    seg = np.arange(N - 1)
+    lo, hi = s.grid[:-1].copy(), s.grid[1:].copy()
+    results: dict[int, list[tuple[float, float, float, float]]] = {i: [] for i in range(N - 1)}
+    failed: dict[int, str] = {}
+    done: list[_Pieces] = []
+    n_pieces = np.zeros(N - 1, dtype=int)
+    for level in range(depth + 1):
+        if seg.size == 0:
+            break
+        P = _enclose(pi, s, seg, lo, hi)
+        obs = _best(
+            P.F,
+            [
+                np.broadcast_to(np.eye(s.nw), P.F.mid.shape).copy(),
+                s.points.observer.P[seg],
+                s.points.observer.P[seg + 1],
+                _lyapunov_candidates(P.F.mid),
+            ],
+        )
+        cl = _best(
+            P.AK,
+            [
+                s.points.closed_loop.P[seg],
+                s.points.closed_loop.P[seg + 1],
+                _lyapunov_candidates(P.AK.mid),
+            ],
+        )
+        nbw = norm2_upper(P.Bw) * (1.0 + MATCH_RTOL)
+        ok = obs.verified & cl.verified
+        for k in np.flatnonzero(ok):
+            i = int(seg[k])
+            eg = float(obs.M[k] / abs(obs.beta[k]))
+            sg = float(cl.M[k] * nbw[k] / abs(cl.beta[k])) * eg
+            results[i].append((float(obs.beta[k]), float(cl.beta[k]), eg, sg))
+            n_pieces[i] += 1
+        done.append(
+            _Pieces(
+                P.seg[ok],
+                P.lo[ok],
+                P.hi[ok],
+                _take(P.AK, ok),
+                _take(P.F, ok),
+                _take(P.Bw, ok),
+                _take(P.dL, ok),
+            )
+        )
+        bad = ~ok
+        if level == depth:
+            for k in np.flatnonzero(bad):
+                why = "-L Bw" if not obs.verified[k] else "A + B K"
+                failed.setdefault(
+                    int(seg[k]),
+                    f"no Lyapunov matrix proves {why} Hurwitz on "
+                    f"[{lo[k]:.6g}, {hi[k]:.6g}] after {depth} bisections",
+                )
+            break
+        mid = 0.5 * (lo[bad] + hi[bad])
+        seg = np.repeat(seg[bad], 2)
+        lo, hi = np.column_stack([lo[bad], mid]).ravel(), np.column_stack([mid, hi[bad]]).ravel()
+    out = []
+    for i in range(N - 1):
+        res = results[i]
+        if i in failed or not res:
+            out.append(
+                IntervalCertificate(
+                    float(s.grid[i]),
+                    float(s.grid[i + 1]),
+                    False,
+                    int(n_pieces[i]),
+                    math.nan,
+                    math.nan,
+                    math.inf,
+                    math.inf,
+                    failed.get(i, "not proven"),
+                )
+            )
+            continue
+        arr = np.array(res)
+        out.append(
+            IntervalCertificate(
+                float(s.grid[i]),
+                float(s.grid[i + 1]),
+                True,
+                len(res),
+                float(arr[:, 0].max()),
+                float(arr[:, 1].max()),
+                float(arr[:, 2].max()),
+                float(arr[:, 3].max()),
+            )
+        )
+    pieces = _concat(done) if done else None
+    return out, pieces
+
+
+def _take(e: Enclosure, mask: NDArray[np.bool_]) -> Enclosure:
+    return Enclosure(e.mid[mask], e.rad[mask])
+
+
+def _concat(parts: list[_Pieces]) -> _Pieces:
+    def cat(name: str) -> Enclosure:
+        encs = [getattr(p, name) for p in parts]
+        return Enclosure(
+            np.concatenate([e.mid for e in encs]), np.concatenate([e.rad for e in encs])
+        )
+
+    return _Pieces(
+        np.concatenate([p.seg for p in parts]),
+        np.concatenate([p.lo for p in parts]),
+        np.concatenate([p.hi for p in parts]),
+        cat("AK"),
+        cat("F"),
+        cat("Bw"),
+        cat("dL"),
+    )
+
+
+def _closed_loop_enclosure(p: _Pieces, rate: float) -> Enclosure:
+    """[[A + B K, B Kw], [L' dv/dt, -L Bw]] over each piece, with B Kw = -Bw and |dv/dt| <= rate."""
+    K = p.AK.mid.shape[0]
+    n, nw = p.AK.mid.shape[1], p.F.mid.shape[1]
+    mid = np.zeros((K, n + nw, n + nw))
+    rad = np.zeros_like(mid)
+    mid[:, :n, :n], rad[:, :n, :n] = p.AK.mid, p.AK.rad
+    mid[:, :n, n:], rad[:, :n, n:] = (
+        -p.Bw.mid,
+        p.Bw.rad + MATCH_RTOL * (np.abs(p.Bw.mid) + p.Bw.rad),
+    )
+    mid[:, n:, n:], rad[:, n:, n:] = p.F.mid, p.F.rad
+    rad[:, n:, :n] = rate * (np.abs(p.dL.mid) + p.dL.rad) * (1 + 4 * _U)
+    return Enclosure(mid, rad)
+
+
+def _time_varying(
+    s: _Draft, pieces: _Pieces | None, rate_bound: float | None
+) -> TimeVaryingCertificate:
+    n, nw = s.n, s.nw
+    nz = n + nw
+    rate = 0.0 if (rate_bound is None or s.observer == "constant") else float(rate_bound)
+    reason_fail = ""
+    if pieces is None or pieces.seg.size == 0:
+        return TimeVaryingCertificate(
+            False,
+            math.inf,
+            math.nan,
+            np.eye(nz),
+            rate_bound,
+            s.observer,
+            "no interval is certified",
+        )
+    Z = _closed_loop_enclosure(pieces, rate)
+    # candidate P from an SDP at a subsample of the pieces' centres (and dv/dt = +-rate)
+    K = Z.mid.shape[0]
+    pick = np.unique(np.linspace(0, K - 1, min(K, 24)).round().astype(int))
+    mats = [Z.mid[k] for k in pick]
+    if rate > 0:
+        mats += [Z.mid[k] + np.pad(Z.rad[k][n:, :n], ((n, 0), (0, nw))) for k in pick]
+        mats += [Z.mid[k] - np.pad(Z.rad[k][n:, :n], ((n, 0), (0, nw))) for k in pick]
+    absc = max(float(np.linalg.eigvals(M).real.max()) for M in mats)
+    if not absc < 0:
+        return TimeVaryingCertificate(
+            False,
+            math.inf,
+            math.nan,
+            np.eye(nz),
+            rate_bound,
+            s.observer,
+            "a frozen closed loop is not Hurwitz",
+        )
+    best: DecayBounds | None = None
+    thetas = (0.2, 0.45, 0.7, 0.9)
+    for P in lmi.common_lyapunov(mats, [theta * absc for theta in thetas]):
+        if P is None:
+            reason_fail = reason_fail or "the common Lyapunov LMI was not solved"
+            continue
+        cand = verify_decay(Z, np.broadcast_to(P, Z.mid.shape).copy())
+        if not cand.verified.all():
+            reason_fail = "the common Lyapunov matrix fails on some interval's enclosure"
+            continue
+        # one (M, beta) for all pieces: the worst
+        M, beta = float(cand.M.max()), float(cand.beta.max())
+        if best is None or M / abs(beta) < float(best.M[0]) / abs(float(best.beta[0])):
+            best = DecayBounds.single(
+                M, beta, P, float(cand.margin.min()), float(cand.p_min.min()), True, "common"
+            )
+    if best is None:
+        return TimeVaryingCertificate(
+            False,
+            math.inf,
+            math.nan,
+            np.eye(nz),
+            rate_bound,
+            s.observer,
+            reason_fail or "no common Lyapunov matrix found",
+        )
+    return TimeVaryingCertificate(
+        True, float(best.M[0]), float(best.beta[0]), best.P[0], rate_bound, s.observer
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class _Draft:
+    """The pointwise part of a schedule (what the interval proofs start from)."""
+
+    grid: Array
+    K: Array
+    L: Array
+    points: CertificateArrays
+    observer: str
+    n: int
+    nw: int
+
+
+def _observer_gains(
+    A: Array, B: Array, Bw: Array, K: Array, observer: str, decay: float | None
+) -> Array:
+    N, n, nw = Bw.shape
+    rates = -np.linalg.eigvals(A + B @ K).real.max(axis=1)
+    sigma = np.full(N, decay) if decay is not None else rates
+    if observer == "scheduled":
+        L, status = lmi.observer_gains(Bw, sigma)
+        for k, st in enumerate(status):
+            lmi.raise_for_status(st, f"observer-gain LMI at grid point {k} (decay {sigma[k]:.4g})")
+        return L
+    L = lmi.common_observer_gain(Bw, float(np.min(sigma)))
+    return np.broadcast_to(L, (N, nw, n)).copy()
+
+
+def schedule(
+    plant: SymbolicPlant,
+    parameter: str,
+    grid: ArrayLike,
+    *,
+    Q: ArrayLike | None = None,
+    R: ArrayLike | None = None,
+    alpha: float | None = None,
+    observer: Literal["scheduled", "constant"] = "scheduled",
+    observer_decay: float | None = None,
+    depth: int = 8,
+    search: Literal["coarse", "full"] = "coarse",
+    rate_bound: float | None = None,
+) -> Schedule:
+    """Design and certify the QFI law at every grid point of ``parameter`` and between them.
+
+    Parameters
+    ----------
+    plant : SymbolicPlant
+        The model (``load_model(...)``); its other parameters keep their bound values.
+    parameter : str
+        The scheduling parameter (e.g. "v").
+    grid : (N,) array
+        Strictly increasing admissible values, N >= 2.
+    Q, R : arrays, optional
+        LQR weights; default the model's.
+    alpha : float, optional
+        Bound on ||dw/dt||; without it the bounds are reported per unit alpha.
+    observer : {"scheduled", "constant"}
+        "scheduled": L(v) from the observer LMI at each grid point (decay = that of A + B K unless
+        ``observer_decay``); "constant": one L for the whole range with a common Lyapunov matrix.
+    depth : int
+        Bisections allowed per grid interval before it is reported as not certified.
+    search : {"coarse", "full"}
+        Effort of the pointwise (M, beta) searches (coarse: a few decay rates per point).
+    rate_bound : float, optional
+        Bound on |dv/dt| for the time-varying certificate of an observer without the rate
+        correction; None certifies arbitrarily fast variation with the corrected observer.
+    """
+    if not isinstance(plant, SymbolicPlant):
+        raise InputError(
+            f"schedule needs a SymbolicPlant (load_model(...)); got {type(plant).__name__}"
+        )
+    info = plant.parameter(parameter)
+    g = np.asarray(grid, dtype=np.float64)
+    if g.ndim != 1 or g.size < 2:
+        raise InputError(
+            f"the grid of {parameter} must be 1-D with at least 2 values; got shape {g.shape}"
+        )
+    if not np.all(np.diff(g) > 0):
+        raise InputError(f"the grid of {parameter} must be strictly increasing")
+    for val in (g[0], g[-1], *g[~np.isfinite(g)]):
+        info.check(float(val))
+    if info.lower is not None:
+        low = g <= info.lower if info.strict else g < info.lower
+        if low.any():
+            info.check(float(g[np.argmax(low)]))
+    if observer not in ("scheduled", "constant"):
+        raise InputError(f"observer must be 'scheduled' or 'constant'; got {observer!r}")
+    if alpha is not None and not (math.isfinite(alpha) and alpha >= 0):
+        raise InputError(f"alpha must be finite and >= 0; got {alpha}")
+    if rate_bound is not None and not (math.isfinite(rate_bound) and rate_bound >= 0):
+        raise InputError(f"rate_bound must be finite and >= 0; got {rate_bound}")
+    if not (isinstance(depth, int) and 0 <= depth <= 20):
+        raise InputError(f"depth must be an integer in [0, 20]; got {depth}")
+    n, m, nw = plant.n, plant.m, plant.nw
+    Q = plant.weights.get("Q") if Q is None else Q
+    R = plant.weights.get("R") if R is None else R
+    if Q is None or R is None:
+        raise InputError("give the LQR weights Q and R (the model has no defaults)")
+    Qm, Rm = check_weight(Q, "Q", n, definite=False), check_weight(R, "R", m, definite=True)
+
+    A, B, Bw = plant.linearize_many(**{parameter: g})
+    # Assumptions 2 and 3 at every grid point, before any work
+    checks = []
+    for k in range(g.size):
+        lp = LinearPlant(A[k], B[k], Bw[k], name=plant.name)
+        try:
+            checks.append(check_stabilizable(lp))
+        except AssumptionError as exc:
+            raise AssumptionError(f"at {parameter} = {g[k]:g}: {exc}") from None
+    Kw = -np.linalg.pinv(B) @ Bw
+    resid = np.linalg.norm(B @ Kw + Bw, axis=(1, 2), ord=2) / np.linalg.norm(Bw, axis=(1, 2), ord=2)
+    if np.any(resid > MATCH_RTOL):
+        k = int(np.argmax(resid))
+        raise AssumptionError(
+            f"the disturbance is not matched at {parameter} = {g[k]:g} (Assumption 3): relative "
+            f"residual {resid[k]:.3g}; scheduling needs a matched disturbance at every grid point"
+        )
+    K, _ = lqr_many(A, B, Qm, Rm)
+    L = _observer_gains(A, B, Bw, K, observer, observer_decay)
+    pts = certify_arrays(A, B, Bw, K, Kw, L, search=search)
+    draft = _Draft(g, K, L, pts, observer, n, nw)
+    pi = _PlantIntervals.build(plant, parameter)
+    intervals, pieces = _certify_intervals(pi, draft, depth)
+    tv = _time_varying(draft, pieces, rate_bound)
+    return Schedule(
+        model=plant,
+        parameter=parameter,
+        grid=g,
+        A=A,
+        B=B,
+        Bw=Bw,
+        K=K,
+        Kw=Kw,
+        L=L,
+        Q=Qm,
+        R=Rm,
+        alpha=alpha,
+        observer=observer,
+        points=pts,
+        intervals=tuple(intervals),
+        time_varying=tv,
+        assumptions=(),
+    )
