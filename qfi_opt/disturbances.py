@@ -85,6 +85,15 @@ class Disturbance:
     def max_rate(self) -> float:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def max_shape(self) -> float:
+        """sup_t |s(t)| of the time profile (1 unless a subclass says otherwise)."""
+        return 1.0
+
+    @property
+    def peak(self) -> float:
+        """sup_t ||w(t)|| (exact for the profile)."""
+        return float(np.linalg.norm(self.amplitude)) * self.max_shape()
+
     @property
     def alpha(self) -> float:
         """sup_t ||dw/dt|| (exact for the profile)."""
@@ -158,6 +167,9 @@ class Ramp(Disturbance):
 
     def max_rate(self) -> float:
         return 1.0
+
+    def max_shape(self) -> float:
+        return self.t1 - self.t0 if math.isfinite(self.t1) else math.inf
 
 
 @dataclass(frozen=True)

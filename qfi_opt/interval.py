@@ -7,7 +7,8 @@ result encloses every value the function takes on each interval. The enclosure i
 the mean-value form f(X) in f(c) + f'(X) (X - c), with f' the CasADi derivative.
 
 Supported operations: + - * /, negation, powers, sqrt, exp, log, sin, cos, tan, atan, tanh,
-sinh, cosh, abs, min, max, 1/x and constants; anything else raises ModelError (the model
+sinh, cosh, abs, min, max, 1/x, the comparisons <= and < and if-else-zero (as CasADi's
+derivatives of min and max use them), and constants; anything else raises ModelError (the model
 then cannot be certified between grid points, which the schedule reports).
 """
 
@@ -139,6 +140,16 @@ def _binary(op: int, a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Arr
         return np.minimum(a, c), np.minimum(b, d)
     if op == ca.OP_FMAX:
         return np.maximum(a, c), np.maximum(b, d)
+    if op in (ca.OP_LE, ca.OP_LT):  # an indicator in {0, 1}
+        true = (b <= c) if op == ca.OP_LE else (b < c)
+        false = (a > d) if op == ca.OP_LE else (a >= d)
+        return np.where(true, 1.0, 0.0), np.where(false, 0.0, 1.0)
+    if op == ca.OP_IF_ELSE_ZERO:  # c ? x : 0 with c in [a, b], x in [c, d] (names shifted)
+        never = (a == 0.0) & (b == 0.0)
+        always = (a > 0.0) | (b < 0.0)
+        lo = np.where(never, 0.0, np.where(always, c, np.minimum(c, 0.0)))
+        hi = np.where(never, 0.0, np.where(always, d, np.maximum(d, 0.0)))
+        return lo, hi
     if op in (ca.OP_POW, ca.OP_CONSTPOW):
         exact_int = (c == d) & (np.round(c) == c) & (np.abs(c) < 64)
         if np.all(exact_int):
