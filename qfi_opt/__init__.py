@@ -21,7 +21,10 @@ M, beta    ||exp(-L Bw t)|| <= M exp(beta t), M >= 1, beta < 0; error bound alph
 The data flow: ``load_model(...) -> SymbolicPlant``, ``.linearize(**p) -> LinearPlant``,
 ``design(plant, ...) -> Design``, ``certify(design, alpha=...) -> Certificate``,
 ``simulate(design, x0=..., w=..., t_final=..., dt=...) -> Trajectory`` (``qfi_opt.disturbances``
-holds the disturbance library), ``reproduce(out)`` for the paper's figures and numbers.
+holds the disturbance library), ``reproduce(out)`` for the paper's figures and numbers;
+``schedule(model, "v", grid) -> Schedule`` (gains and certificates over a speed range, proven
+between grid points), ``simulate_batch(schedule, v=...)`` for whole sweeps and
+``simulate_scheduled(schedule, speed=SpeedProfile(...))`` for a time-varying speed.
 """
 
 from . import disturbances as disturbances
@@ -38,9 +41,18 @@ from .errors import QfiError as QfiError
 from .errors import SolverError as SolverError
 from .plant import LinearPlant as LinearPlant
 from .reproduce import reproduce as reproduce
+from .schedule import IntervalCertificate as IntervalCertificate
+from .schedule import Schedule as Schedule
+from .schedule import TimeVaryingCertificate as TimeVaryingCertificate
+from .schedule import schedule as schedule
 from .simulate import EnvelopeCheck as EnvelopeCheck
 from .simulate import Trajectory as Trajectory
 from .simulate import simulate as simulate
+from .sweep import BatchTrajectory as BatchTrajectory
+from .sweep import ScheduledTrajectory as ScheduledTrajectory
+from .sweep import SpeedProfile as SpeedProfile
+from .sweep import simulate_batch as simulate_batch
+from .sweep import simulate_scheduled as simulate_scheduled
 from .symbolic import SymbolicPlant as SymbolicPlant
 from .symbolic import builtin_models as builtin_models
 from .symbolic import load_model as load_model

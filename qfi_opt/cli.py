@@ -251,6 +251,123 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_speeds(text: str) -> np.ndarray:
+    parts = text.split(":")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        start, stop, count = float(parts[0]), float(parts[1]), int(parts[2])
+    except ValueError:
+        raise QfiError(f"--speeds expects START:STOP:N, e.g. 5:60:56; got {text!r}") from None
+    if count < 2 or not stop > start:
+        raise QfiError(f"--speeds needs STOP > START and N >= 2; got {text!r}")
+    return np.linspace(start, stop, count)
+
+
+class _Progress:
+    """A one-line progress bar on stderr (only when stderr is a terminal or the sweep is long)."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+
+    def __call__(self, fraction: float, stage: str) -> None:
+        if not self.enabled:
+            return
+        width = 30
+        done = round(width * fraction)
+        end = "\n" if fraction >= 1.0 else ""
+        sys.stderr.write(
+            f"\rsweep [{'#' * done}{'.' * (width - done)}] {fraction:4.0%} {stage:<26}{end}"
+        )
+        sys.stderr.flush()
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from .figures import plot_bounds, plot_gains
+    from .output import atomic_dir, check_target, write_json
+    from .schedule import schedule
+
+    check_target(args.out, force=args.force)
+    speeds = _parse_speeds(args.speeds)
+    model = load_model(args.model, **_parse_set(args.set))
+    progress = _Progress(sys.stderr.isatty() or speeds.size >= 200)
+    s = schedule(
+        model,
+        args.parameter,
+        speeds,
+        alpha=args.alpha,
+        observer=args.observer,
+        depth=args.depth,
+        rate_bound=args.rate_bound,
+        progress=progress,
+    )
+    rows = s.table()
+    with atomic_dir(args.out, force=args.force) as tmp:
+        m, n, nw = model.m, model.n, model.nw
+        head = [args.parameter]
+        head += [f"K{i + 1}{j + 1}" for i in range(m) for j in range(n)]
+        head += [f"Kw{i + 1}{j + 1}" for i in range(m) for j in range(nw)]
+        head += [f"L{i + 1}{j + 1}" for i in range(nw) for j in range(n)]
+        head += [
+            "M",
+            "beta",
+            "M0",
+            "beta0",
+            "error_gain",
+            "state_gain",
+            "error_bound",
+            "state_bound",
+            "verified",
+        ]
+        lines = [",".join(head)]
+        for k, r in enumerate(rows):
+            vals = [
+                r["v"],
+                *s.K[k].ravel(),
+                *s.Kw[k].ravel(),
+                *s.L[k].ravel(),
+                r["M"],
+                r["beta"],
+                r["M0"],
+                r["beta0"],
+                r["error_gain"],
+                r["state_gain"],
+                r["error_bound"],
+                r["state_bound"],
+            ]
+            lines.append(
+                ",".join(f"{float(x):.17g}" for x in vals) + f",{str(r['verified']).lower()}"
+            )
+        (tmp / "sweep.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+        write_json(
+            tmp / "sweep.json",
+            {
+                "model": model.name,
+                "parameters": model.parameters,
+                "parameter": args.parameter,
+                "alpha": args.alpha,
+                "observer": args.observer,
+                "certified": s.certified,
+                "why_not": s.why_not(),
+                "interval_error_gain": s.interval_error_gain,
+                "interval_state_gain": s.interval_state_gain,
+                "speeds": rows,
+                "intervals": [c.as_dict() for c in s.intervals],
+                "time_varying": None if s.time_varying is None else s.time_varying.as_dict(),
+            },
+        )
+        plot_gains(s, tmp / "gains.png")
+        plot_bounds(s, tmp / "bounds.png")
+    verdict = (
+        f"certified over [{speeds[0]:g}, {speeds[-1]:g}]"
+        if s.certified
+        else f"NOT certified: {s.why_not()}"
+    )
+    print(f"{model.name}: {speeds.size} speeds, {verdict}")
+    print(f"wrote {args.out}/sweep.csv, sweep.json, gains.png, bounds.png")
+    return 0 if s.certified else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="qfi-opt", description="Quasi full information control: design, certify, simulate."
@@ -283,6 +400,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.set_defaults(func=_cmd_simulate)
+    p = sub.add_parser("sweep", help="schedule and certify the law over a range of speeds")
+    p.add_argument("model", metavar="MODEL", help="built-in model, model .py file or plant file")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a model parameter (repeatable)",
+    )
+    p.add_argument("--speeds", required=True, metavar="START:STOP:N", help="the grid, e.g. 5:60:56")
+    p.add_argument("--parameter", default="v", help="the scheduling parameter (default v)")
+    p.add_argument(
+        "--alpha", type=float, help="bound on ||dw/dt|| (default: bounds per unit alpha)"
+    )
+    p.add_argument(
+        "--observer",
+        choices=("scheduled", "constant"),
+        default="scheduled",
+        help="L scheduled with the speed, or one L for the whole range",
+    )
+    p.add_argument("--depth", type=int, default=8, help="bisections allowed per grid interval")
+    p.add_argument(
+        "--rate-bound",
+        type=float,
+        help="bound on |dv/dt| for an observer without the rate correction",
+    )
+    p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    p.set_defaults(func=_cmd_sweep)
     p = sub.add_parser("reproduce", help="reproduce the paper's Figs. 2, 3, 5 and its numbers")
     p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
     p.add_argument("--dt", type=float, default=0.01, help="output interval of the simulations [s]")

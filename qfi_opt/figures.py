@@ -108,3 +108,92 @@ def plot_error_envelope(traj: Trajectory, envelope: Array, path: Path, *, title:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_gains(schedule: Any, path: Path) -> None:
+    """Every entry of K, Kw and L against the scheduling parameter (grid points marked)."""
+    plt = _pyplot()
+    v = schedule.grid
+    par = schedule.parameter
+    unit = schedule.model.parameter(par).unit
+    fig, axes = plt.subplots(1, 3, figsize=(13.0, 3.6))
+    for ax, (name, G) in zip(
+        axes, (("K", schedule.K), ("Kw", schedule.Kw), ("L", schedule.L)), strict=True
+    ):
+        for i in range(G.shape[1]):
+            for j in range(G.shape[2]):
+                ax.plot(v, G[:, i, j], ".-", ms=3, lw=1.2, label=f"{name}[{i + 1},{j + 1}]")
+        ax.set_title(name, fontsize=10)
+        ax.set_xlabel(f"{par} [{unit}]" if unit else par)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(
+        "Scheduled gains (K, L interpolated linearly between grid points; Kw exact)", fontsize=10
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_bounds(schedule: Any, path: Path) -> None:
+    """Certified bounds against the scheduling parameter: at grid points and over each interval."""
+    plt = _pyplot()
+    v = schedule.grid
+    par = schedule.parameter
+    unit = schedule.model.parameter(par).unit
+    per_unit = schedule.alpha is None
+    scale = 1.0 if per_unit else float(schedule.alpha)
+    fig, axes = plt.subplots(1, 2, figsize=(11.0, 3.8))
+    ax = axes[0]
+    ax.plot(
+        v, scale * schedule.error_gain, "o-", ms=3, color="C0", label="error bound, grid points"
+    )
+    ax.plot(
+        v, scale * schedule.state_gain, "s-", ms=3, color="C1", label="state bound, grid points"
+    )
+    for k, c in enumerate(schedule.intervals):
+        if c.verified:
+            ax.hlines(
+                scale * c.error_gain,
+                c.lo,
+                c.hi,
+                color="C0",
+                lw=2.5,
+                alpha=0.45,
+                label="error bound, whole interval" if k == 0 else None,
+            )
+            ax.hlines(
+                scale * c.state_gain,
+                c.lo,
+                c.hi,
+                color="C1",
+                lw=2.5,
+                alpha=0.45,
+                label="state bound (cascade), whole interval" if k == 0 else None,
+            )
+        else:
+            ax.axvspan(
+                c.lo, c.hi, color="red", alpha=0.2, label="not certified" if k == 0 else None
+            )
+    ax.set_yscale("log")
+    ax.set_ylabel("bound per unit alpha" if per_unit else f"bound (alpha = {scale:g})")
+    ax.set_xlabel(f"{par} [{unit}]" if unit else par)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    ax = axes[1]
+    ax.plot(v, schedule.points.observer.beta, "o-", ms=3, label="beta of -L Bw")
+    ax.plot(v, schedule.points.closed_loop.beta, "s-", ms=3, label="beta0 of A + B K")
+    ax.plot(
+        v,
+        np.linalg.eigvals(schedule.A + schedule.B @ schedule.K).real.max(axis=1),
+        "--",
+        lw=1,
+        label="spectral abscissa of A + B K",
+    )
+    ax.set_ylabel("certified decay rate [1/s]")
+    ax.set_xlabel(f"{par} [{unit}]" if unit else par)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -29,6 +29,7 @@ simulation does; dL/dt = L'(v) dv/dt with v and dv/dt measured) or a constant L,
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -666,6 +667,7 @@ def schedule(
     depth: int = 8,
     search: Literal["coarse", "full"] = "coarse",
     rate_bound: float | None = None,
+    progress: Callable[[float, str], None] | None = None,
 ) -> Schedule:
     """Design and certify the QFI law at every grid point of ``parameter`` and between them.
 
@@ -691,6 +693,8 @@ def schedule(
     rate_bound : float, optional
         Bound on |dv/dt| for the time-varying certificate of an observer without the rate
         correction; None certifies arbitrarily fast variation with the corrected observer.
+    progress : callable, optional
+        Called as progress(fraction done, stage) after each stage (for progress bars).
     """
     if not isinstance(plant, SymbolicPlant):
         raise InputError(
@@ -725,7 +729,9 @@ def schedule(
         raise InputError("give the LQR weights Q and R (the model has no defaults)")
     Qm, Rm = check_weight(Q, "Q", n, definite=False), check_weight(R, "R", m, definite=True)
 
+    report = progress or (lambda fraction, stage: None)
     A, B, Bw = plant.linearize_many(**{parameter: g})
+    report(0.05, "linearized")
     # Assumptions 2 and 3 at every grid point, before any work
     checks = []
     for k in range(g.size):
@@ -744,11 +750,15 @@ def schedule(
         )
     K, _ = lqr_many(A, B, Qm, Rm)
     L = _observer_gains(A, B, Bw, K, observer, observer_decay)
+    report(0.25, "gains designed")
     pts = certify_arrays(A, B, Bw, K, Kw, L, search=search)
+    report(0.55, "grid points certified")
     draft = _Draft(g, K, L, pts, observer, n, nw)
     pi = _PlantIntervals.build(plant, parameter)
     intervals, pieces = _certify_intervals(pi, draft, depth)
+    report(0.85, "intervals certified")
     tv = _time_varying(draft, pieces, rate_bound)
+    report(1.0, "time-varying certificate")
     return Schedule(
         model=plant,
         parameter=parameter,
