@@ -487,6 +487,78 @@ def ellipsoid_bounds(Acl: Enclosure, n: int, *, search: Search = "full") -> Elli
     return Ellipsoids(gain, Q_best, np.where(np.isfinite(gain), lam_best, np.nan))
 
 
+def _inf_norm_upper(E: Enclosure) -> Array:
+    """An upper bound on the induced infinity norm (max row sum) of every matrix in E."""
+    big = np.abs(E.mid) + E.rad
+    return big.sum(axis=-1).max(axis=-1) * (1.0 + 2 * big.shape[-1] * 2.0**-53) + 1e-300
+
+
+def _expm_step(A: Enclosure, h: Array, order: int = 18) -> tuple[Enclosure, Enclosure]:
+    """Enclosures of exp(A h) and of exp(A tau) for every tau in [0, h] (stacks, h per matrix).
+
+    Taylor series to ``order`` with the remainder bound ||Ah||^{k+1} / (k+1)! / (1 - ||Ah|| / (k+2))
+    on every entry (||.|| the infinity norm; needs ||A h|| <= 1/2, which the caller ensures).
+    """
+    N, n, _ = A.mid.shape
+    Ah = A.scale(h)
+    nrm = _inf_norm_upper(Ah)
+    term = exact(np.broadcast_to(np.eye(n), (N, n, n)).copy())
+    full = term
+    hull = Enclosure(term.mid.copy(), term.rad.copy())
+    for j in range(1, order + 1):
+        term = (term @ Ah).scale(1.0 / j)
+        full = full + term
+        # tau^j / h^j ranges over [0, 1]: term * [0, 1] = term/2 +- |term|/2
+        half = np.abs(term.mid) * 0.5 + term.rad
+        hull = hull + Enclosure(0.5 * term.mid, half)
+    rem = nrm ** (order + 1) / math.factorial(order + 1) / (1.0 - nrm / (order + 2)) * 1.01 + 1e-300
+    widen = rem[:, None, None] * np.ones((1, n, n))
+    return Enclosure(full.mid, full.rad + widen), Enclosure(hull.mid, hull.rad + widen)
+
+
+#: Steps of the L1 bound's enclosure of [0, T] (at least; more when ||A|| T needs them).
+L1_STEPS = 1500
+
+
+def l1_gains(
+    A: Enclosure, G: Array, C: Array, decay: DecayBounds, *, steps: int = L1_STEPS
+) -> Array:
+    """Proven upper bounds on int_0^inf ||C exp(A s) G|| ds for each A of the stack.
+
+    For z' = A z + G d with ||d|| <= 1, this bounds sup ||C z|| from z(0) = 0: the tightest bound
+    of this kind (the reachable worst case is sup_c int ||G' exp(A' s) C' c|| ds for unit c),
+    up to its Riemann-sum error (about 1e-3 relative).
+    On [0, T] the integrand is enclosed step by step: on [k h, (k+1) h],
+    C exp(A s) G lies in C exp(A k h) exp(A [0, h]) G (Taylor enclosures of exp(A h) and of its
+    hull over [0, h]), so the step contributes at most h times the largest norm in that
+    enclosure (an upper Riemann sum). The tail beyond T is at most ||C|| M / |beta|
+    ||exp(A T) G|| by the decay certificate ||exp(A s)|| <= M e^{beta s} of A; T is chosen so
+    that M e^{beta T} = 1e-4. inf where the decay certificate is not verified.
+    """
+    N, nz, _ = A.mid.shape
+    out = np.full(N, np.inf)
+    ok = decay.verified & (decay.beta < 0)
+    if not ok.any():
+        return out
+    idx = np.flatnonzero(ok)
+    Ak = Enclosure(A.mid[idx], A.rad[idx])
+    M, beta = decay.M[idx], decay.beta[idx]
+    T = np.log(1e4 * M) / np.abs(beta)
+    steps = max(steps, int(np.ceil(2.0 * float(np.max(_inf_norm_upper(Ak) * T)))))  # ||A h|| <= 1/2
+    h = T / steps
+    E, hull = _expm_step(Ak, h)
+    CG, Gx = exact(C), exact(G)
+    P = exact(np.broadcast_to(np.eye(nz), Ak.mid.shape).copy())  # exp(A k h)
+    total = np.zeros(idx.size)
+    for _ in range(steps):
+        total = total + h * norm2_upper(CG @ P @ hull @ Gx)
+        P = P @ E
+    tail = norm2_upper(CG) * M / np.abs(beta) * norm2_upper(P @ Gx)
+    res = (total + tail) * (1 + 1e-12)
+    out[idx] = np.where(np.isfinite(res), res, np.inf)
+    return out
+
+
 @dataclass(frozen=True)
 class CertificateArrays:
     """Certificates of a stack of designs, per unit alpha (arrays with the stack's length first).
@@ -504,10 +576,12 @@ class CertificateArrays:
     mismatch_gain: Array
     BKw_norm: Array
     verified: NDArray[np.bool_]
+    error_l1_gain: Array
+    state_l1_gain: Array
 
     @property
     def state_gain(self) -> Array:
-        return np.minimum(self.cascade_gain, self.ellipsoid.gain)
+        return np.minimum(np.minimum(self.cascade_gain, self.ellipsoid.gain), self.state_l1_gain)
 
 
 def certify_arrays(
@@ -520,8 +594,13 @@ def certify_arrays(
     *,
     search: Search = "full",
     ellipsoid: bool = True,
+    tight: bool = False,
 ) -> CertificateArrays:
-    """Certify a stack of designs (arrays with the stack's length first), per unit alpha."""
+    """Certify a stack of designs (arrays with the stack's length first), per unit alpha.
+
+    ``tight`` also computes the L1 bounds of :func:`l1_gains` (the tightest rigorous bounds here,
+    for the error and for the state of the closed loop (15)).
+    """
     AK = exact(A) + exact(B) @ exact(K)
     F = -(exact(L) @ exact(Bw))
     BKw = exact(B) @ exact(Kw)
@@ -532,20 +611,39 @@ def certify_arrays(
     cascade = np.where(cl.verified, cl.ratio * nbkw * error_gain * _UP, np.inf)
     mismatch = np.where(cl.verified, cl.ratio * norm2_upper(BKw + exact(Bw)) * _UP, np.inf)
     N, n = A.shape[0], A.shape[1]
+    nw = Bw.shape[2]
+    mid = np.zeros((N, n + nw, n + nw))
+    rad = np.zeros_like(mid)
+    mid[:, :n, :n], rad[:, :n, :n] = AK.mid, AK.rad
+    mid[:, :n, n:], rad[:, :n, n:] = BKw.mid, BKw.rad
+    mid[:, n:, n:], rad[:, n:, n:] = F.mid, F.rad
+    Acl = Enclosure(mid, rad)
     if ellipsoid and search != "none":
-        nw = Bw.shape[2]
-        mid = np.zeros((N, n + nw, n + nw))
-        rad = np.zeros_like(mid)
-        mid[:, :n, :n], rad[:, :n, :n] = AK.mid, AK.rad
-        mid[:, :n, n:], rad[:, :n, n:] = BKw.mid, BKw.rad
-        mid[:, n:, n:], rad[:, n:, n:] = F.mid, F.rad
-        ell = ellipsoid_bounds(Enclosure(mid, rad), n, search=search)
+        ell = ellipsoid_bounds(Acl, n, search=search)
     else:
         ell = Ellipsoids(
             np.full(N, np.inf), np.zeros((N, n + Bw.shape[2], n + Bw.shape[2])), np.full(N, np.nan)
         )
+    err_l1 = np.full(N, np.inf)
+    state_l1 = np.full(N, np.inf)
+    if tight:
+        eye_w = np.eye(nw)
+        err_l1 = l1_gains(F, -eye_w, eye_w, obs)
+        cl_z = decay_bounds(Acl, search="none")
+        G = np.vstack([np.zeros((n, nw)), -eye_w])
+        C = np.hstack([np.eye(n), np.zeros((n, nw))])
+        state_l1 = l1_gains(Acl, G, C, cl_z)
     return CertificateArrays(
-        obs, cl, error_gain, cascade, ell, mismatch, nbkw, obs.verified & cl.verified
+        obs,
+        cl,
+        error_gain,
+        cascade,
+        ell,
+        mismatch,
+        nbkw,
+        obs.verified & cl.verified,
+        err_l1,
+        state_l1,
     )
 
 
@@ -573,6 +671,9 @@ class Certificate:
         The bound on ||w|| a mismatched design's state bound rests on.
     BKw_norm : float
         A proven upper bound on ||B Kw|| (the coupling of e into x in (15)).
+    error_bound_l1 : float or None
+        With ``tight=True``: alpha times a proven bound on int ||exp(-L Bw s)|| ds, the tightest
+        rigorous ultimate bound on ||e|| here (Theorem 1's alpha M / |beta| bounds that integral).
     verified : bool
         True only when M, beta and the error bound are proven and so is every finite state bound.
     notes : tuple of str
@@ -592,6 +693,7 @@ class Certificate:
     ellipsoid_rate: float | None
     w_max: float | None
     BKw_norm: float
+    error_bound_l1: float | None
     verified: bool
     notes: tuple[str, ...] = field(default=())
 
@@ -649,6 +751,7 @@ class Certificate:
                 "M": self.M,
                 "beta": self.beta,
                 "error_bound": self.error_bound,
+                "error_bound_l1": self.error_bound_l1,
                 "state_bound": self.state_bound,
                 "state_bounds": dict(self.state_bounds),
                 "observer_certificate": self.observer.as_dict(),
@@ -669,7 +772,12 @@ def _times(alpha: float, gain: float) -> float:
 
 
 def certify(
-    design: Design, *, alpha: float, w_max: float | None = None, ellipsoid: bool = True
+    design: Design,
+    *,
+    alpha: float,
+    w_max: float | None = None,
+    ellipsoid: bool = True,
+    tight: bool = False,
 ) -> Certificate:
     """Certify a design under ||dw/dt|| <= alpha (Assumption 1): Theorem 1 and Theorem 2(b).
 
@@ -681,7 +789,10 @@ def certify(
     w_max : float, optional
         Bound on ||w||; needed for a state bound only when the design is mismatched.
     ellipsoid : bool
-        Also compute the invariant-ellipsoid state bound (an LMI line search).
+        Also compute the invariant-ellipsoid state bound.
+    tight : bool
+        Also compute the L1 bounds of :func:`l1_gains` (usually the tightest rigorous state bound, a few
+        tenths of a second): ``error_bound_l1`` and ``state_bounds["l1"]``.
 
     Returns
     -------
@@ -709,6 +820,7 @@ def certify(
         design.L[None],
         search="full",
         ellipsoid=ellipsoid and design.matched,
+        tight=tight and design.matched,
     )
     obs, cl = arr.observer.at(0), arr.closed_loop.at(0)
     notes: list[str] = []
@@ -729,7 +841,9 @@ def certify(
                 bounds["cascade"] + _times(w_max, float(arr.mismatch_gain[0]))
             ) * _UP
             notes.append(f"state bound assumes ||w|| <= w_max = {w_max:g}")
-    elif ellipsoid:
+    if design.matched and tight:
+        bounds["l1"] = _times(alpha, float(arr.state_l1_gain[0]))
+    if design.matched and ellipsoid:
         gain = float(arr.ellipsoid.gain[0])
         bounds["ellipsoid"] = _times(alpha, gain)
         if math.isfinite(gain):
@@ -755,6 +869,7 @@ def certify(
         ellipsoid_rate=rate,
         w_max=w_max,
         BKw_norm=float(arr.BKw_norm[0]),
+        error_bound_l1=_times(alpha, float(arr.error_l1_gain[0])) if tight else None,
         verified=verified,
         notes=tuple(notes),
     )
