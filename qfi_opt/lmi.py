@@ -65,12 +65,14 @@ class SolveStats:
         }
 
 
-def raise_for_status(status: str, what: str) -> None:
-    """Raise unless Clarabel's status is ``Solved``."""
+def raise_for_status(status: str, what: str, hint: str = "") -> None:
+    """Raise unless Clarabel's status is ``Solved``; ``hint`` says what to try when infeasible."""
     if status == "Solved":
         return
     if status == "PrimalInfeasible":
-        raise InfeasibleError(f"{what}: the LMI is infeasible (Clarabel: {status})")
+        raise InfeasibleError(
+            f"{what}: the LMI is infeasible (Clarabel: {status})" + (f"; {hint}" if hint else "")
+        )
     raise SolverError(
         f"{what}: Clarabel stopped with status {status!r}, which is not accepted as a solution; "
         f"try rescaling the plant (states of similar size) or a smaller decay rate"

@@ -17,7 +17,8 @@ the origin x = 0, u = 0, w = 0, which must be an equilibrium; A, B and Bw are Ca
 of f, never typed in a second time.
 
 A plant file (``.json`` or ``.toml``) with ``A``, ``B``, ``Bw`` and optional ``Q``, ``R``, ``K``,
-``L`` is read as the linear model f = A x + B u + Bw w with no parameters.
+``L`` is read as the linear model f = A x + B u + Bw w with no parameters; without ``Q`` and
+``R`` the LQR weights are Q = I, R = I.
 """
 
 from __future__ import annotations
@@ -478,7 +479,10 @@ def _linear_module(data: Mapping[str, Any], path: Path) -> ModuleType:
     module.STATES = tuple(f"x{i + 1}" for i in range(lp.n))  # type: ignore[attr-defined]
     module.INPUTS = tuple(f"u{i + 1}" for i in range(lp.m))  # type: ignore[attr-defined]
     module.DISTURBANCES = tuple(f"w{i + 1}" for i in range(lp.nw))  # type: ignore[attr-defined]
-    module.WEIGHTS = {k: data[k] for k in ("Q", "R", "K", "L") if k in data}  # type: ignore[attr-defined]
+    # a plant file without LQR weights gets Q = I, R = I (stated in the README)
+    weights = {"Q": np.eye(lp.n).tolist(), "R": np.eye(lp.m).tolist()}
+    weights.update({k: data[k] for k in ("Q", "R", "K", "L") if k in data})
+    module.WEIGHTS = weights  # type: ignore[attr-defined]
     module.NAME = lp.name  # type: ignore[attr-defined]
     return module
 

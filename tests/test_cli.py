@@ -313,9 +313,13 @@ def test_non_stabilizable_plant(capsys, tmp_path):
     assert "not stabilizable" in err and "eigenvalue 1 and left eigenvector [1, 0]" in err
 
 
-def test_plant_file_without_weights(capsys, tmp_path):
+def test_plant_file_without_weights_gets_identity_weights(capsys, tmp_path):
     path = write_json(tmp_path / "bare.json", {"A": [[1.0]], "B": [[4.0]], "Bw": [[1.0]]})
-    assert "give the LQR weights Q and R" in run_bad(capsys, "design", str(path))
+    assert main(["design", str(path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    # Q = R = 1 on x' = x + 4u + w is the paper's example 5.1: K = -1.2808 (sec. 5.1)
+    assert out["Q"] == [[1.0]] and out["R"] == [[1.0]]
+    assert abs(out["K"][0][0] - (-1.2808)) < 1e-4
 
 
 def test_bad_weights_and_gains_in_a_plant_file(capsys, tmp_path):
