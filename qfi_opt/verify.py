@@ -74,10 +74,11 @@ class Enclosure:
     def __matmul__(self, other: Enclosure | ArrayLike) -> Enclosure:
         o = _enc(other)
         k = self.mid.shape[-1]
-        c = self.mid @ o.mid
-        am, bm = np.abs(self.mid), np.abs(o.mid)
-        err = gamma(k + 2) * (am @ bm) + am @ o.rad + self.rad @ (bm + o.rad)
-        return Enclosure(c, _up(err, k + 4))
+        with np.errstate(over="ignore", invalid="ignore"):  # inf/nan radii mean "unknown"
+            c = self.mid @ o.mid
+            am, bm = np.abs(self.mid), np.abs(o.mid)
+            err = gamma(k + 2) * (am @ bm) + am @ o.rad + self.rad @ (bm + o.rad)
+        return Enclosure(c, np.where(np.isnan(err), np.inf, _up(err, k + 4)))
 
     def __rmatmul__(self, other: ArrayLike) -> Enclosure:
         return _enc(other) @ self
@@ -149,8 +150,9 @@ def _certifies_above(M: Array, sigma: Array) -> NDArray[np.bool_]:
 def _split(S: Enclosure | ArrayLike) -> tuple[Array, Array]:
     """Symmetric midpoint and an upper bound on ||X - mid||_2 for every symmetric X in S."""
     e = _enc(S).sym()
-    r = np.sqrt(np.square(e.rad).sum(axis=(-2, -1)))
-    return e.mid, _up(r, 8)
+    with np.errstate(over="ignore", invalid="ignore"):
+        r = np.sqrt(np.square(e.rad).sum(axis=(-2, -1)))
+    return e.mid, np.where(np.isnan(r), np.inf, _up(r, 8))
 
 
 def is_positive_definite(
@@ -190,5 +192,7 @@ def max_eig_upper(S: Enclosure | ArrayLike) -> Array:
 def norm2_upper(S: Enclosure | ArrayLike) -> Array:
     """A proven upper bound on the spectral norm of every matrix in S (by the Frobenius norm)."""
     e = _enc(S)
-    big = np.abs(e.mid) + e.rad
-    return _up(np.sqrt(np.square(big).sum(axis=(-2, -1))), 2 * big.shape[-1] * big.shape[-2] + 4)
+    with np.errstate(over="ignore", invalid="ignore"):
+        big = np.abs(e.mid) + e.rad
+        out = _up(np.sqrt(np.square(big).sum(axis=(-2, -1))), 2 * big.shape[-1] * big.shape[-2] + 4)
+    return np.where(np.isnan(out), np.inf, out)

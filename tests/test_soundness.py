@@ -1,0 +1,207 @@
+"""Soundness: no certified bound is ever below what the plant can actually reach.
+
+For z' = F z + G d with ||d|| <= alpha and z(0) = 0, the input
+d(t) = alpha G' exp(F'(T - t)) C' c / ||G' exp(F'(T - t)) C' c|| (c a unit vector) drives c'C z(T)
+to alpha int_0^T ||G' exp(F' s) C' c|| ds, so every valid bound on ||C z|| is at least that
+(the reachable worst case). Here it is computed independently (scipy expm and quadrature) for
+the estimation error (F = -L Bw, G = -I: eq. (5)) and for the state of the closed loop (15)
+(F = [[A + BK, B Kw], [0, -L Bw]], G = [0; -I]), over random matched plants of up to 6 states
+(hypothesis), and the whole QFI loop is simulated under that worst-case disturbance and must stay
+inside the certified envelopes. Ill-conditioned plants must either certify correctly or refuse.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.integrate
+import scipy.linalg
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+import qfi_opt
+from qfi_opt import LinearPlant, QfiError, certify, design
+from qfi_opt.disturbances import Samples
+from qfi_opt.plant import check_stabilizable
+
+#: The quadrature of the reachable worst case is shrunk by this much before it is compared
+#: with a bound (a lower bound must not be inflated by quadrature error).
+QUAD_RTOL = 2e-3
+#: A simulated norm may exceed a proven envelope only by the integrator's error.
+SIM_RTOL = 1e-6
+#: ||exp(F t)|| on a grid against M e^{beta t}: expm and the 2-norm are accurate to a few ulps.
+ENVELOPE_RTOL = 1e-9
+ALPHA = 0.7
+
+
+def reachable(F: np.ndarray, G: np.ndarray, C: np.ndarray, *, points: int = 3001, seed: int = 0):
+    """alpha-free reachable worst case sup_c int_0^inf ||G' exp(F' s) C' c|| ds (a lower bound:
+    the sup over a finite set of directions c), the best c and the horizon used."""
+    s_max = -np.linalg.eigvals(F).real.max()
+    T = 40.0 / s_max
+    s = np.linspace(0.0, T, points)
+    step = scipy.linalg.expm(F.T * (s[1] - s[0]))
+    rng = np.random.default_rng(seed)
+    p = C.shape[0]
+    dirs = [np.eye(p)[i] for i in range(p)] + [
+        v / np.linalg.norm(v) for v in rng.normal(size=(24, p))
+    ]
+    best, best_c = 0.0, dirs[0]
+    for c in dirs:
+        y = C.T @ c
+        vals = np.empty(points)
+        for k in range(points):
+            vals[k] = np.linalg.norm(G.T @ y)
+            y = step @ y
+        val = float(scipy.integrate.trapezoid(vals, s))
+        if val > best:
+            best, best_c = val, c
+    return best, best_c, T
+
+
+def closed_loop(d: qfi_opt.Design) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    p = d.plant
+    n, nw = p.n, p.nw
+    F = np.block([[p.A + p.B @ d.K, p.B @ d.Kw], [np.zeros((nw, n)), -d.L @ p.Bw]])
+    G = np.vstack([np.zeros((n, nw)), -np.eye(nw)])
+    C = np.hstack([np.eye(n), np.zeros((n, nw))])
+    return F, G, C
+
+
+@st.composite
+def matched_plants(draw):
+    n = draw(st.integers(1, 6))
+    m = draw(st.integers(1, 3))
+    nw = draw(st.integers(1, min(m, n)))
+    seed = draw(st.integers(0, 2**31 - 1))
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(n, n)) + rng.uniform(-1.5, 1.0) * np.eye(n)
+    B = rng.normal(size=(n, m))
+    Bw = B @ rng.normal(size=(m, nw))
+    plant = LinearPlant(A, B, Bw)
+    check = check_stabilizable(plant, raise_error=False)
+    assume(check.value >= 0.05)  # keep away from nearly unstabilizable pairs
+    assume(np.linalg.svd(Bw, compute_uv=False)[-1] > 0.05)
+    return plant
+
+
+def check_decay(bound: qfi_opt.DecayBound, F: np.ndarray) -> None:
+    """||exp(F t)|| <= M exp(beta t) on a dense grid."""
+    t = np.linspace(0.0, 12.0 / abs(bound.beta), 400)
+    step = scipy.linalg.expm(F * (t[1] - t[0]))
+    E = np.eye(F.shape[0])
+    for tk in t:
+        assert np.linalg.norm(E, 2) <= bound.M * math.exp(bound.beta * tk) * (1 + ENVELOPE_RTOL)
+        E = step @ E
+
+
+@given(plant=matched_plants())
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_every_certified_bound_dominates_the_reachable_worst_case(plant):
+    d = design(plant, Q=np.eye(plant.n), R=np.eye(plant.m))
+    c = certify(d, alpha=ALPHA, tight=True)
+    if not c.verified:  # an honest refusal; what it does claim must still hold
+        assert c.error_bound == math.inf
+        return
+    F = -d.L @ plant.Bw
+    check_decay(c.observer, F)
+    check_decay(c.closed_loop, plant.A + plant.B @ d.K)
+    nw = plant.nw
+    reach_e, _, _ = reachable(F, -np.eye(nw), np.eye(nw))
+    assert c.error_bound >= ALPHA * reach_e * (1 - QUAD_RTOL)
+    assert c.error_bound_l1 is not None and c.error_bound_l1 >= ALPHA * reach_e * (1 - QUAD_RTOL)
+    reach_x, _, _ = reachable(*closed_loop(d))
+    for name, bound in c.state_bounds.items():
+        assert bound >= ALPHA * reach_x * (1 - QUAD_RTOL), name
+    assert c.state_bound >= ALPHA * reach_x * (1 - QUAD_RTOL)
+
+
+def worst_case_disturbance(F, G, C, c, T, alpha, t):
+    """w(t) with dw/dt = alpha G' exp(F'(T - t)) C' c / ||.|| on the grid t (w(0) = 0)."""
+    y = np.array([G.T @ scipy.linalg.expm(F.T * (T - tk)) @ C.T @ c for tk in t])
+    norm = np.linalg.norm(y, axis=1, keepdims=True)
+    d = alpha * np.divide(y, norm, out=np.zeros_like(y), where=norm > 0)
+    w = scipy.integrate.cumulative_trapezoid(d, t, axis=0, initial=0.0)
+    return w, d
+
+
+def _4ws(v: float) -> qfi_opt.Design:
+    return design(qfi_opt.load_model("four_wheel_steering", v=v).linearize())
+
+
+@pytest.mark.parametrize("v", [5.0, 30.0, 60.0])
+@pytest.mark.parametrize("target", ["error", "state"])
+def test_simulation_under_the_worst_case_input_stays_inside(v, target):
+    d = _4ws(v)
+    cert = certify(d, alpha=ALPHA)
+    F, G, C = (-d.L @ d.plant.Bw, -np.eye(1), np.eye(1)) if target == "error" else closed_loop(d)
+    reach, c, T = reachable(F, G, C)
+    T = min(T, 8.0)
+    t = np.linspace(0.0, T, 4001)
+    w, _ = worst_case_disturbance(F, G, C, c, T, ALPHA, t)
+    dist = Samples(t, w)
+    assert dist.alpha <= ALPHA * (1 + 1e-12)  # the samples' slopes average dw/dt
+    tr = qfi_opt.simulate(d, x0=np.zeros(2), w=dist, t_final=T, dt=t[1] - t[0])
+    check = tr.check(cert)
+    assert check.error_ratio <= 1.0 and check.state_envelope_ratio <= 1.0, check
+    # the input does what it is built for: it nearly reaches the worst case at T
+    reached = abs(float(c @ (tr.e[-1] if target == "error" else tr.x[-1])))
+    assert reached >= 0.98 * ALPHA * reach  # T = 8 s is many time constants of these loops
+
+
+def scaled(
+    plant: LinearPlant, Q: np.ndarray, exponents: list[int]
+) -> tuple[LinearPlant, np.ndarray]:
+    """The same plant in the coordinates x' = T x, T = diag(10^k); Q' = T^-T Q T^-1."""
+    T = np.diag([10.0**k for k in exponents])
+    Ti = np.linalg.inv(T)
+    return LinearPlant(T @ plant.A @ Ti, T @ plant.B, T @ plant.Bw), Ti.T @ Q @ Ti
+
+
+@pytest.mark.parametrize(
+    "exponents", [[-6, -6], [6, 6], [-6, 6], [6, -6], [3, -3], [-3, 0], [0, 6]]
+)
+def test_ill_conditioned_4ws_certifies_correctly_or_refuses(exponents):
+    base = qfi_opt.load_model("four_wheel_steering").linearize()
+    plant, Q = scaled(base, np.eye(2), exponents)
+    try:
+        d = design(plant, Q=Q, R=2 * np.eye(2))
+        c = certify(d, alpha=ALPHA)
+    except QfiError as exc:  # a refusal must say why
+        assert len(str(exc)) > 20
+        return
+    if not c.verified:
+        assert c.notes
+        return
+    F = -d.L @ plant.Bw
+    check_decay(c.observer, F)
+    check_decay(c.closed_loop, plant.A + plant.B @ d.K)
+    reach_e, _, _ = reachable(F, -np.eye(1), np.eye(1))
+    assert c.error_bound >= ALPHA * reach_e * (1 - QUAD_RTOL)
+    reach_x, _, _ = reachable(*closed_loop(d))
+    assert c.state_bound >= ALPHA * reach_x * (1 - QUAD_RTOL)
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("spread", [3, 6])
+def test_ill_conditioned_random_plants_certify_correctly_or_refuse(seed, spread):
+    rng = np.random.default_rng(seed)
+    n, m = 3, 2
+    base = LinearPlant(rng.normal(size=(n, n)), rng.normal(size=(n, m)), np.zeros((n, 1)) + 1.0)
+    base = LinearPlant(base.A, base.B, base.B @ rng.normal(size=(m, 1)))
+    exps = list(rng.integers(-spread, spread + 1, size=n))
+    plant, Q = scaled(base, np.eye(n), exps)
+    try:
+        d = design(plant, Q=Q, R=np.eye(m))
+        c = certify(d, alpha=ALPHA)
+    except QfiError as exc:
+        assert len(str(exc)) > 20
+        return
+    if not c.verified:
+        return
+    F = -d.L @ plant.Bw
+    check_decay(c.observer, F)
+    reach_x, _, _ = reachable(*closed_loop(d))
+    assert c.state_bound >= ALPHA * reach_x * (1 - QUAD_RTOL)
