@@ -205,3 +205,72 @@ def test_ill_conditioned_random_plants_certify_correctly_or_refuse(seed, spread)
     check_decay(c.observer, F)
     reach_x, _, _ = reachable(*closed_loop(d))
     assert c.state_bound >= ALPHA * reach_x * (1 - QUAD_RTOL)
+
+
+# --- the verifier catches what it should ------------------------------------------------------
+
+
+def _nonnormal_design() -> qfi_opt.Design:
+    """-L Bw = -[[1, 10], [0, 2]]: P = I proves nothing; the certificate must come from an LMI."""
+    plant = LinearPlant([[1.0, 2.0], [0.0, -1.0]], np.eye(2), np.eye(2))
+    return design(plant, Q=np.eye(2), R=np.eye(2), L=[[1.0, 10.0], [0.0, 2.0]])
+
+
+def test_an_lmi_row_with_a_wrong_sign_never_verifies_a_wrong_bound(monkeypatch):
+    """A decay-rate LMI whose main row has the wrong sign (F'P + PF - 2 beta P >> +delta I) hands
+    back matrices that prove nothing; the certificate must fall back or refuse, never accept."""
+    import cvxpy as cp
+
+    from qfi_opt import lmi
+    from qfi_opt.sdp import BatchSDP
+
+    def wrong(n: int) -> BatchSDP:
+        F, beta, delta = cp.Parameter((n, n)), cp.Parameter(), cp.Parameter()
+        P, t = cp.Variable((n, n), symmetric=True), cp.Variable()
+        eye = np.eye(n)
+        lhs = F.T @ P + P @ F - 2 * beta * P
+        cons = [P >> eye, P << t * eye, 0.5 * (lhs + lhs.T) >> delta * eye]  # the wrong sign
+        return BatchSDP(cp.Problem(cp.Minimize(t), cons), [F, beta, delta], {"P": P, "t": t})
+
+    monkeypatch.setattr(lmi, "_decay_template", wrong)
+    d = _nonnormal_design()
+    c = certify(d, alpha=1.0)
+    assert c.observer.method != "decay-rate LMI"  # nothing the wrong LMI returned was used
+    if c.observer.verified:
+        check_decay(c.observer, -d.L @ d.plant.Bw)
+
+
+@pytest.mark.parametrize("scale", [1e-3, 1e-6, 1e-9])
+def test_a_perturbed_lyapunov_matrix_proves_only_what_is_true(scale):
+    """verify_decay on P + perturbation: whatever (M, beta) it proves must hold for exp(F t)."""
+    from qfi_opt.certify import decay_bounds, verify_decay
+    from qfi_opt.verify import exact
+
+    F = -np.array([[1.0, 10.0], [0.0, 2.0]])
+    good = decay_bounds(exact(F[None]), search="full")
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        E = rng.normal(size=(2, 2))
+        P = good.P[0] + scale * np.abs(good.P[0]).max() * (E + E.T)
+        cand = verify_decay(exact(F[None]), P[None])
+        if cand.verified[0]:
+            check_decay(cand.at(0), F)
+        # a perturbation never makes the proven ratio better than any valid pair can be:
+        # M >= 1 and beta >= the spectral abscissa s = -1, so M / |beta| >= 1 / |s|
+        s = np.linalg.eigvals(F).real.max()
+        assert cand.ratio[0] >= 1.0 / abs(s) * (1 - 1e-12)
+
+
+def test_a_lyapunov_matrix_for_the_wrong_plant_is_rejected():
+    """P proving a decay rate for F does not prove it for a slightly different plant."""
+    from qfi_opt.certify import decay_bounds, verify_decay
+    from qfi_opt.verify import exact
+
+    F = -np.array([[1.0, 10.0], [0.0, 2.0]])
+    P = decay_bounds(exact(F[None]), search="full").P
+    F_bad = F + np.array([[0.0, 0.0], [0.3, 0.0]])  # eigenvalues move right
+    cand = verify_decay(exact(F_bad[None]), P)
+    if cand.verified[0]:
+        check_decay(cand.at(0), F_bad)
+    # the true abscissa of F_bad bounds beta from below for any valid certificate
+    assert cand.beta[0] >= np.linalg.eigvals(F_bad).real.max() - 1e-12
