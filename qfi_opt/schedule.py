@@ -16,7 +16,10 @@ the interval by interval arithmetic on the model's own CasADi expressions (mean-
 :mod:`qfi_opt.interval`); a Lyapunov matrix (from the neighbouring grid points' certificates, or
 the Lyapunov equation at the interval's centre) is then verified against the whole enclosure with
 the rigorous checks of :mod:`qfi_opt.verify`. An interval that fails is bisected, up to
-``depth`` times; one that still fails is reported as not certified, with the reason.
+``depth`` times; one that still fails is reported as not certified, with the reason. The matching
+condition B(v) Kw(v) + Bw(v) = 0, on which the state bounds and the time-varying certificate
+rest, is re-checked at sampled values inside every interval; an interval where it fails is
+reported as not certified too.
 
 **Time-varying speed.** A common quadratic Lyapunov function V = z'Pz of the closed loop (15),
 z = [x; e], verified on every interval's enclosure, proves exponential stability and the
@@ -626,6 +629,46 @@ def _time_varying(
     )
 
 
+#: Values per grid interval at which the matching condition B Kw + Bw = 0 is re-checked
+#: (Assumption 3 between grid points; sampled, not proven).
+MATCH_SAMPLES = 16
+
+
+def _unmatched_between(
+    plant: SymbolicPlant, parameter: str, grid: Array, intervals: list[IntervalCertificate]
+) -> list[IntervalCertificate]:
+    """Withdraw the claims of intervals where B(v) Kw(v) + Bw(v) = 0 fails at a sampled v.
+
+    The state bounds and the time-varying certificate rest on x' = (A + B K) x + B Kw e, i.e. on
+    the matching condition at every v; it is checked at the grid points only when the gains are
+    designed. Here it is re-checked at MATCH_SAMPLES values inside every interval.
+    """
+    frac = (np.arange(MATCH_SAMPLES) + 0.5) / MATCH_SAMPLES
+    v = (grid[:-1, None] + frac[None, :] * np.diff(grid)[:, None]).ravel()
+    _, B, Bw = plant.linearize_many(**{parameter: v})
+    resid = np.linalg.norm(B @ (-np.linalg.pinv(B) @ Bw) + Bw, axis=(1, 2), ord=2)
+    nbw = np.linalg.norm(Bw, axis=(1, 2), ord=2)
+    bad = (~(resid <= MATCH_RTOL * nbw)).reshape(grid.size - 1, MATCH_SAMPLES)
+    out = []
+    for i, c in enumerate(intervals):
+        if c.verified and bad[i].any():
+            k = i * MATCH_SAMPLES + int(np.argmax(bad[i]))
+            c = IntervalCertificate(
+                c.lo,
+                c.hi,
+                False,
+                c.pieces,
+                c.beta,
+                c.beta0,
+                c.error_gain,
+                math.inf,
+                f"the disturbance is not matched at {parameter} = {v[k]:.6g} (relative residual "
+                f"||B Kw + Bw|| / ||Bw|| = {resid[k] / nbw[k]:.3g}, Assumption 3): no state bound",
+            )
+        out.append(c)
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class _Draft:
     """The pointwise part of a schedule (what the interval proofs start from)."""
@@ -706,10 +749,10 @@ def schedule(
         raise InputError(
             f"the grid of {parameter} must be 1-D with at least 2 values; got shape {g.shape}"
         )
-    if not np.all(np.diff(g) > 0):
-        raise InputError(f"the grid of {parameter} must be strictly increasing")
     for val in (g[0], g[-1], *g[~np.isfinite(g)]):
         info.check(float(val))
+    if not np.all(np.diff(g) > 0):
+        raise InputError(f"the grid of {parameter} must be strictly increasing")
     if info.lower is not None:
         low = g <= info.lower if info.strict else g < info.lower
         if low.any():
@@ -756,8 +799,21 @@ def schedule(
     draft = _Draft(g, K, L, pts, observer, n, nw)
     pi = _PlantIntervals.build(plant, parameter)
     intervals, pieces = _certify_intervals(pi, draft, depth)
+    intervals = _unmatched_between(plant, parameter, g, intervals)
     report(0.85, "intervals certified")
-    tv = _time_varying(draft, pieces, rate_bound)
+    if all(c.verified for c in intervals):
+        tv = _time_varying(draft, pieces, rate_bound)
+    else:
+        # a common Lyapunov function of the certified pieces says nothing about the others
+        tv = TimeVaryingCertificate(
+            False,
+            math.inf,
+            math.nan,
+            np.eye(n + nw),
+            rate_bound,
+            observer,
+            "not every grid interval is certified for frozen values of the parameter",
+        )
     report(1.0, "time-varying certificate")
     return Schedule(
         model=plant,

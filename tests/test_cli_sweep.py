@@ -1,0 +1,254 @@
+"""The ``sweep`` subcommand of the command line (qfi_opt.cli): gains and bounds per speed in CSV and
+JSON, plots of both against speed, a progress bar on long sweeps, and its failure paths."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import textwrap
+from pathlib import Path
+
+import matplotlib.image
+import numpy as np
+import pytest
+
+from qfi_opt import load_model, schedule
+from qfi_opt.cli import main
+
+#: exit status of every user mistake (qfi_opt.cli.EXIT_USAGE); 1 is "ran, but not certified".
+USAGE = 2
+NOT_CERTIFIED = 1
+#: The CSV holds %.17g numbers, which round-trip float64 exactly; the schedule is recomputed here,
+#: so this only allows for a (not observed) difference between two runs of the same computation.
+CSV_RTOL = 1e-12
+#: The sweep of the brief: 12 speeds 5..60 m/s, alpha = 0.1.
+SPEEDS = "5:60:12"
+GRID = np.linspace(5.0, 60.0, 12)
+ALPHA = 0.1
+#: Columns of sweep.csv for the 4WS (m = n = 2, nw = 1): v, K, Kw, L row by row, then the bounds.
+HEADER = [
+    "v",
+    "K11",
+    "K12",
+    "K21",
+    "K22",
+    "Kw11",
+    "Kw21",
+    "L11",
+    "L12",
+    "M",
+    "beta",
+    "M0",
+    "beta0",
+    "error_gain",
+    "state_gain",
+    "error_bound",
+    "state_bound",
+    "verified",
+]
+#: A plot is "non-trivial" when it is a real image with visible content (pixel spread).
+MIN_PIXELS, MIN_PIXEL_STD = 200, 0.02
+
+# x' = a x + b(v) (u + w), b(v) = 0.1 + (v - 3)^2: on the grid {1, 5} the interpolated loop is
+# unstable at v = 3 (see tests/test_schedule.py), so the sweep must say NOT certified.
+DIP_MODEL = textwrap.dedent(
+    '''
+    """x' = a x + b(v) (u + w), b(v) = 0.1 + (v - 3)^2."""
+
+    from __future__ import annotations
+
+    from dataclasses import dataclass
+    from typing import Any
+
+    from qfi_opt.symbolic import Signal, parameter
+
+    NAME = "dip"
+    STATES = (Signal("x", "1", "state"),)
+    INPUTS = (Signal("u", "1", "control input"),)
+    DISTURBANCES = (Signal("w", "1", "input perturbation"),)
+    WEIGHTS = {"Q": [[1.0]], "R": [[1.0]]}
+
+
+    @dataclass(frozen=True)
+    class Parameters:
+        a: float = parameter(1.0, "1/s", "drift coefficient", source="test")
+        v: float = parameter(3.0, "1", "scheduling parameter", source="test", lower=0.0)
+
+
+    def f(x: Any, u: Any, w: Any, p: Parameters) -> Any:
+        return p.a * x[0] + (0.1 + (p.v - 3.0) ** 2) * (u[0] + w[0])
+    '''
+)
+
+
+def _sweep(out: Path, *extra: str, model: str = "four_wheel_steering", speeds: str = SPEEDS):
+    return main(["sweep", model, "--speeds", speeds, *extra, "--out", str(out)])
+
+
+def _one_error_line(err: str, match: str) -> None:
+    assert err.endswith("\n")
+    assert err.count("\n") == 1, err
+    assert err.startswith("qfi-opt: error: ")
+    assert match in err, err
+
+
+def _read_csv(path: Path) -> tuple[list[str], list[list[str]]]:
+    with path.open(encoding="utf-8", newline="") as fh:
+        rows = list(csv.reader(fh))
+    return rows[0], rows[1:]
+
+
+def _check_png(path: Path) -> np.ndarray:
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    img = matplotlib.image.imread(path)
+    assert img.ndim == 3 and min(img.shape[:2]) >= MIN_PIXELS
+    assert float(img[..., :3].std()) > MIN_PIXEL_STD  # not a blank canvas
+    return img
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return schedule(load_model("four_wheel_steering"), "v", GRID, alpha=ALPHA)
+
+
+def test_sweep_writes_csv_json_and_plots(tmp_path, capsys, reference):
+    out = tmp_path / "sweep"
+    assert _sweep(out, "--alpha", str(ALPHA)) == 0
+    cap = capsys.readouterr()
+    assert "four_wheel_steering: 12 speeds, certified over [5, 60]" in cap.out
+    assert f"wrote {out}/sweep.csv, sweep.json, gains.png, bounds.png" in cap.out
+    assert cap.err == ""  # no progress bar: 12 speeds and stderr is not a terminal
+    assert sorted(p.name for p in out.iterdir()) == [
+        "bounds.png",
+        "gains.png",
+        "sweep.csv",
+        "sweep.json",
+    ]
+
+    header, rows = _read_csv(out / "sweep.csv")
+    assert header == HEADER
+    assert len(rows) == 12
+    s = reference
+    for k, row in enumerate(rows):
+        assert len(row) == len(HEADER)
+        vals = [float(x) for x in row[:-1]]
+        assert vals[0] == GRID[k]
+        expect = [
+            *s.K[k].ravel(),
+            *s.Kw[k].ravel(),
+            *s.L[k].ravel(),
+            s.M[k],
+            s.beta[k],
+            s.points.closed_loop.M[k],
+            s.points.closed_loop.beta[k],
+            s.error_gain[k],
+            s.state_gain[k],
+            s.error_bound[k],
+            s.state_bound[k],
+        ]
+        np.testing.assert_allclose(vals[1:], expect, rtol=CSV_RTOL, atol=0)
+        assert row[-1] == "true"
+        # error_bound = alpha M / |beta| (Theorem 1), from the file's own columns
+        M, beta, eb = vals[9], vals[10], vals[15]
+        assert eb == pytest.approx(ALPHA * M / abs(beta), rel=1e-12)
+
+    data = json.loads((out / "sweep.json").read_text(encoding="utf-8"))
+    assert data["model"] == "four_wheel_steering"
+    assert data["parameter"] == "v" and data["alpha"] == ALPHA
+    assert data["certified"] is True and data["why_not"] == ""
+    assert [r["v"] for r in data["speeds"]] == GRID.tolist()
+    assert all(r["verified"] for r in data["speeds"])
+    np.testing.assert_allclose(
+        [r["error_bound"] for r in data["speeds"]], s.error_bound, rtol=CSV_RTOL
+    )
+    np.testing.assert_allclose(data["speeds"][5]["K"], s.K[5], rtol=CSV_RTOL)
+    assert len(data["intervals"]) == 11
+    assert all(c["verified"] for c in data["intervals"])
+    assert [c["lo"] for c in data["intervals"]] == GRID[:-1].tolist()
+    assert data["interval_error_gain"] == pytest.approx(s.interval_error_gain, rel=CSV_RTOL)
+    assert data["time_varying"]["verified"] is True
+
+    gains = _check_png(out / "gains.png")
+    bounds = _check_png(out / "bounds.png")
+    assert gains.shape != bounds.shape or not np.array_equal(gains, bounds)
+
+
+def test_sweep_that_is_not_certified_says_so(tmp_path, capsys):
+    model = tmp_path / "dip.py"
+    model.write_text(DIP_MODEL)
+    out = tmp_path / "sweep"
+    assert _sweep(out, model=str(model), speeds="1:5:2") == NOT_CERTIFIED
+    cap = capsys.readouterr()
+    assert "dip: 2 speeds, NOT certified: [1, 5]: no Lyapunov matrix proves A + B K Hurwitz" in (
+        cap.out
+    )
+    data = json.loads((out / "sweep.json").read_text(encoding="utf-8"))
+    assert data["certified"] is False
+    assert "[1, 5]" in data["why_not"]
+    assert data["intervals"][0]["verified"] is False
+    assert data["intervals"][0]["error_gain"] == "inf"
+    assert data["interval_error_gain"] == "inf"
+    assert data["time_varying"]["verified"] is False
+    # the grid points themselves are fine: only the interval between them fails
+    header, rows = _read_csv(out / "sweep.csv")
+    assert header[:4] == ["v", "K11", "Kw11", "L11"]  # n = m = nw = 1
+    assert [r[-1] for r in rows] == ["true", "true"]
+    assert math.isnan(float(rows[0][header.index("error_bound")]))  # no --alpha: per unit alpha
+    assert float(rows[0][header.index("error_gain")]) > 0
+
+
+@pytest.mark.parametrize(
+    ("speeds", "match"),
+    [
+        ("5:60", "--speeds expects START:STOP:N"),
+        ("5:60:12:3", "--speeds expects START:STOP:N"),
+        ("a:60:12", "--speeds expects START:STOP:N"),
+        ("5:60:x", "--speeds expects START:STOP:N"),
+        ("5:60:2.5", "--speeds expects START:STOP:N"),
+        ("60:5:12", "--speeds needs STOP > START and N >= 2"),
+        ("5:60:1", "--speeds needs STOP > START and N >= 2"),
+        ("0:60:12", "parameter v = 0 m/s"),
+    ],
+)
+def test_bad_speeds(tmp_path, capsys, speeds, match):
+    out = tmp_path / "sweep"
+    assert _sweep(out, speeds=speeds) == USAGE
+    cap = capsys.readouterr()
+    _one_error_line(cap.err, match)
+    assert cap.out == ""
+    assert not out.exists()
+
+
+def test_unknown_parameter(tmp_path, capsys):
+    assert _sweep(tmp_path / "sweep", "--parameter", "speed") == USAGE
+    _one_error_line(capsys.readouterr().err, "has no parameter 'speed'")
+
+
+def test_existing_out_needs_force(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    out.mkdir()
+    (out / "keep.txt").write_text("old")
+    assert _sweep(out) == USAGE
+    cap = capsys.readouterr()
+    _one_error_line(cap.err, f"output folder {out} already exists; pass --force to replace it")
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]  # untouched
+    assert _sweep(out, "--force", speeds="5:60:3") == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "bounds.png",
+        "gains.png",
+        "sweep.csv",
+        "sweep.json",
+    ]
+
+
+def test_progress_bar_on_a_long_sweep(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert _sweep(out, "--alpha", str(ALPHA), speeds="5:60:200") == 0
+    cap = capsys.readouterr()
+    assert "200 speeds, certified over [5, 60]" in cap.out
+    assert "sweep [" in cap.err
+    assert "100%" in cap.err and cap.err.endswith("\n")
+    assert "qfi-opt: error" not in cap.err
+    _, rows = _read_csv(out / "sweep.csv")
+    assert len(rows) == 200
