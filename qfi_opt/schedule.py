@@ -31,6 +31,7 @@ simulation does; dL/dt = L'(v) dv/dt with v and dv/dt measured) or a constant L,
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -48,7 +49,7 @@ from .errors import AssumptionError, InputError
 from .interval import IntervalFunction, to_enclosure
 from .plant import MATCH_RTOL, AssumptionCheck, LinearPlant, check_stabilizable
 from .symbolic import SymbolicPlant
-from .verify import Enclosure, norm2_upper
+from .verify import Enclosure, exact, norm2_upper
 
 __all__ = ["IntervalCertificate", "Schedule", "TimeVaryingCertificate", "schedule"]
 
@@ -64,7 +65,9 @@ class IntervalCertificate:
     ``error_gain`` = max M / |beta| of -L(v) Bw(v) over the interval's pieces (the Theorem 1 bound
     per unit alpha); ``state_gain`` the cascade state bound per unit alpha; ``beta``/``beta0`` the
     worst certified decay rates of -L Bw and A + B K; ``pieces`` how many sub-intervals the proof
-    needed.
+    needed. ``matching`` says how B(v) Kw(v) + Bw(v) = 0 is known on the interval: "proven"
+    (B(v) has full row rank at every v of it, by an enclosure of B B'), or "sampled" (the residual
+    is below MATCH_RTOL at MATCH_SAMPLES values: a check, not a proof).
     """
 
     lo: float
@@ -76,6 +79,7 @@ class IntervalCertificate:
     error_gain: float
     state_gain: float
     reason: str = ""
+    matching: str = ""
 
     def as_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -634,38 +638,70 @@ def _time_varying(
 MATCH_SAMPLES = 16
 
 
-def _unmatched_between(
-    plant: SymbolicPlant, parameter: str, grid: Array, intervals: list[IntervalCertificate]
+def _full_row_rank(pi: _PlantIntervals, lo: Array, hi: Array) -> NDArray[np.bool_]:
+    """True where B(v) has full row rank for every v in [lo, hi] (proven).
+
+    W = B B' over the piece is enclosed (mean-value form of B); with C = mid(W)^-1,
+    ||C W - I|| < 1 for every member proves W, hence B B', nonsingular.
+    """
+    c = 0.5 * (lo + hi)
+    _, Bc, _ = pi.at_points(c)
+    _, dB, _ = pi.derivatives(lo, hi)
+    B_S = _widen(Bc, dB, 0.5 * (hi - lo) * (1 + 4 * _U))
+    W = B_S @ B_S.T
+    with np.errstate(all="ignore"):
+        try:
+            C = np.linalg.inv(W.mid)
+        except np.linalg.LinAlgError:
+            return np.zeros(lo.size, dtype=bool)
+    R = exact(C) @ W - exact(np.broadcast_to(np.eye(pi.n), W.mid.shape).copy())
+    return np.asarray(norm2_upper(R) < 1.0)
+
+
+def _check_matching_between(
+    pi: _PlantIntervals,
+    plant: SymbolicPlant,
+    parameter: str,
+    grid: Array,
+    intervals: list[IntervalCertificate],
 ) -> list[IntervalCertificate]:
-    """Withdraw the claims of intervals where B(v) Kw(v) + Bw(v) = 0 fails at a sampled v.
+    """How B(v) Kw(v) + Bw(v) = 0 is known between grid points; withdraw claims where it fails.
 
     The state bounds and the time-varying certificate rest on x' = (A + B K) x + B Kw e, i.e. on
-    the matching condition at every v; it is checked at the grid points only when the gains are
-    designed. Here it is re-checked at MATCH_SAMPLES values inside every interval.
+    the matching condition at every v. It is proven on an interval when B(v) B(v)' > 0 for every
+    v in it (B(v) of full row rank: every Bw is in its range), from the mean-value enclosure of
+    B; otherwise it is checked at MATCH_SAMPLES values inside the interval and labelled "sampled".
     """
+    lo, hi = grid[:-1], grid[1:]
+    proven = np.zeros(lo.size, dtype=bool)
+    if pi.m >= pi.n:
+        for split in (1, 4, 16, 64):  # bisect until B(v) B(v)' is proven nonsingular on every piece
+            todo = np.flatnonzero(~proven)
+            if todo.size == 0:
+                break
+            edges = lo[todo, None] + (hi - lo)[todo, None] * np.linspace(0, 1, split + 1)[None, :]
+            a, b = edges[:, :-1].ravel(), edges[:, 1:].ravel()
+            proven[todo] = _full_row_rank(pi, a, b).reshape(todo.size, split).all(axis=1)
     frac = (np.arange(MATCH_SAMPLES) + 0.5) / MATCH_SAMPLES
-    v = (grid[:-1, None] + frac[None, :] * np.diff(grid)[:, None]).ravel()
+    v = (lo[:, None] + frac[None, :] * np.diff(grid)[:, None]).ravel()
     _, B, Bw = plant.linearize_many(**{parameter: v})
     resid = np.linalg.norm(B @ (-np.linalg.pinv(B) @ Bw) + Bw, axis=(1, 2), ord=2)
     nbw = np.linalg.norm(Bw, axis=(1, 2), ord=2)
     bad = (~(resid <= MATCH_RTOL * nbw)).reshape(grid.size - 1, MATCH_SAMPLES)
     out = []
-    for i, c in enumerate(intervals):
-        if c.verified and bad[i].any():
+    for i, cert in enumerate(intervals):
+        how = "proven" if proven[i] else "sampled"
+        if cert.verified and not proven[i] and bad[i].any():
             k = i * MATCH_SAMPLES + int(np.argmax(bad[i]))
-            c = IntervalCertificate(
-                c.lo,
-                c.hi,
-                False,
-                c.pieces,
-                c.beta,
-                c.beta0,
-                c.error_gain,
-                math.inf,
-                f"the disturbance is not matched at {parameter} = {v[k]:.6g} (relative residual "
-                f"||B Kw + Bw|| / ||Bw|| = {resid[k] / nbw[k]:.3g}, Assumption 3): no state bound",
+            cert = dataclasses.replace(
+                cert,
+                verified=False,
+                state_gain=math.inf,
+                reason=f"the disturbance is not matched at {parameter} = {v[k]:.6g} (relative "
+                f"residual ||B Kw + Bw|| / ||Bw|| = {resid[k] / nbw[k]:.3g}, Assumption 3): no "
+                f"state bound",
             )
-        out.append(c)
+        out.append(dataclasses.replace(cert, matching=how))
     return out
 
 
@@ -799,7 +835,7 @@ def schedule(
     draft = _Draft(g, K, L, pts, observer, n, nw)
     pi = _PlantIntervals.build(plant, parameter)
     intervals, pieces = _certify_intervals(pi, draft, depth)
-    intervals = _unmatched_between(plant, parameter, g, intervals)
+    intervals = _check_matching_between(pi, plant, parameter, g, intervals)
     report(0.85, "intervals certified")
     if all(c.verified for c in intervals):
         tv = _time_varying(draft, pieces, rate_bound)
