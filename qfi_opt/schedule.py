@@ -566,71 +566,92 @@ def _closed_loop_enclosure(p: _Pieces, rate: float) -> Enclosure:
     return Enclosure(mid, rad)
 
 
+#: Rounds of refinement of the time-varying certificate: pieces where the common P fails are
+#: bisected (tighter enclosures) and their centres added to the LMI's vertices.
+TV_ROUNDS = 4
+
+
+def _vertices(Z: Enclosure, idx: NDArray[np.intp], n: int, nw: int, rate: float) -> list[Array]:
+    """The closed-loop matrices at the pieces' centres (and at dv/dt = +-rate)."""
+    mats = [Z.mid[k] for k in idx]
+    if rate > 0:
+        mats += [Z.mid[k] + np.pad(Z.rad[k][n:, :n], ((n, 0), (0, nw))) for k in idx]
+        mats += [Z.mid[k] - np.pad(Z.rad[k][n:, :n], ((n, 0), (0, nw))) for k in idx]
+    return mats
+
+
+def _split_pieces(pi: _PlantIntervals, s: _Draft, p: _Pieces, bad: NDArray[np.bool_]) -> _Pieces:
+    """The pieces with the ``bad`` ones bisected (their enclosures recomputed)."""
+    mid = 0.5 * (p.lo[bad] + p.hi[bad])
+    seg = np.repeat(p.seg[bad], 2)
+    lo = np.column_stack([p.lo[bad], mid]).ravel()
+    hi = np.column_stack([mid, p.hi[bad]]).ravel()
+    keep = ~bad
+    kept = _Pieces(
+        p.seg[keep],
+        p.lo[keep],
+        p.hi[keep],
+        _take(p.AK, keep),
+        _take(p.F, keep),
+        _take(p.Bw, keep),
+        _take(p.dL, keep),
+    )
+    return _concat([kept, _enclose(pi, s, seg, lo, hi)])
+
+
 def _time_varying(
-    s: _Draft, pieces: _Pieces | None, rate_bound: float | None
+    pi: _PlantIntervals, s: _Draft, pieces: _Pieces | None, rate_bound: float | None
 ) -> TimeVaryingCertificate:
+    """One P for the closed loop (15) at every v (and dv/dt) in the range, verified on every
+    piece's enclosure; where it fails the pieces are bisected and become LMI vertices."""
     n, nw = s.n, s.nw
     nz = n + nw
     rate = 0.0 if (rate_bound is None or s.observer == "constant") else float(rate_bound)
-    reason_fail = ""
-    if pieces is None or pieces.seg.size == 0:
+
+    def refuse(reason: str) -> TimeVaryingCertificate:
         return TimeVaryingCertificate(
-            False,
-            math.inf,
-            math.nan,
-            np.eye(nz),
-            rate_bound,
-            s.observer,
-            "no interval is certified",
+            False, math.inf, math.nan, np.eye(nz), rate_bound, s.observer, reason
         )
+
+    if pieces is None or pieces.seg.size == 0:
+        return refuse("no interval is certified")
     Z = _closed_loop_enclosure(pieces, rate)
-    # candidate P from an SDP at a subsample of the pieces' centres (and dv/dt = +-rate)
     K = Z.mid.shape[0]
-    pick = np.unique(np.linspace(0, K - 1, min(K, 24)).round().astype(int))
-    mats = [Z.mid[k] for k in pick]
-    if rate > 0:
-        mats += [Z.mid[k] + np.pad(Z.rad[k][n:, :n], ((n, 0), (0, nw))) for k in pick]
-        mats += [Z.mid[k] - np.pad(Z.rad[k][n:, :n], ((n, 0), (0, nw))) for k in pick]
+    mats = _vertices(
+        Z, np.unique(np.linspace(0, K - 1, min(K, 24)).round().astype(int)), n, nw, rate
+    )
     absc = max(float(np.linalg.eigvals(M).real.max()) for M in mats)
     if not absc < 0:
-        return TimeVaryingCertificate(
-            False,
-            math.inf,
-            math.nan,
-            np.eye(nz),
-            rate_bound,
-            s.observer,
-            "a frozen closed loop is not Hurwitz",
-        )
-    best: DecayBounds | None = None
+        return refuse("a frozen closed loop is not Hurwitz")
     thetas = (0.2, 0.45, 0.7, 0.9)
-    for P in lmi.common_lyapunov(mats, [theta * absc for theta in thetas]):
-        if P is None:
-            reason_fail = reason_fail or "the common Lyapunov LMI was not solved"
-            continue
-        cand = verify_decay(Z, np.broadcast_to(P, Z.mid.shape).copy())
-        if not cand.verified.all():
-            reason_fail = "the common Lyapunov matrix fails on some interval's enclosure"
-            continue
-        # one (M, beta) for all pieces: the worst
-        M, beta = float(cand.M.max()), float(cand.beta.max())
-        if best is None or M / abs(beta) < float(best.M[0]) / abs(float(best.beta[0])):
-            best = DecayBounds.single(
-                M, beta, P, float(cand.margin.min()), float(cand.p_min.min()), True, "common"
-            )
-    if best is None:
-        return TimeVaryingCertificate(
-            False,
-            math.inf,
-            math.nan,
-            np.eye(nz),
-            rate_bound,
-            s.observer,
-            reason_fail or "no common Lyapunov matrix found",
-        )
-    return TimeVaryingCertificate(
-        True, float(best.M[0]), float(best.beta[0]), best.P[0], rate_bound, s.observer
-    )
+    reason = "no common Lyapunov matrix found"
+    for _ in range(TV_ROUNDS):
+        best: tuple[float, float, Array] | None = None
+        worst_bad: NDArray[np.bool_] | None = None
+        for P in lmi.common_lyapunov(mats, [theta * absc for theta in thetas]):
+            if P is None:
+                reason = "the common Lyapunov LMI was not solved"
+                continue
+            cand = verify_decay(Z, np.broadcast_to(P, Z.mid.shape).copy())
+            if not cand.verified.all():
+                bad = ~cand.verified
+                if worst_bad is None or bad.sum() < worst_bad.sum():
+                    worst_bad = bad
+                reason = "the common Lyapunov matrix fails on some interval's enclosure"
+                continue
+            M, beta = float(cand.M.max()), float(cand.beta.max())  # one (M, beta) for all pieces
+            if best is None or M / abs(beta) < best[0] / abs(best[1]):
+                best = (M, beta, P)
+        if best is not None:
+            return TimeVaryingCertificate(True, best[0], best[1], best[2], rate_bound, s.observer)
+        if worst_bad is None:
+            break
+        # tighter enclosures where the best candidate failed, and those places as vertices
+        pieces = _split_pieces(pi, s, pieces, worst_bad)
+        Z = _closed_loop_enclosure(pieces, rate)
+        failing = np.flatnonzero(np.isin(pieces.seg, pieces.seg[-2 * int(worst_bad.sum()) :]))
+        mats = mats + _vertices(Z, failing[:: max(1, failing.size // 24)], n, nw, rate)
+    return refuse(reason)
 
 
 #: Values per grid interval at which the matching condition B Kw + Bw = 0 is re-checked
@@ -838,7 +859,7 @@ def schedule(
     intervals = _check_matching_between(pi, plant, parameter, g, intervals)
     report(0.85, "intervals certified")
     if all(c.verified for c in intervals):
-        tv = _time_varying(draft, pieces, rate_bound)
+        tv = _time_varying(pi, draft, pieces, rate_bound)
     else:
         # a common Lyapunov function of the certified pieces says nothing about the others
         tv = TimeVaryingCertificate(
