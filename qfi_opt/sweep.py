@@ -306,7 +306,8 @@ class SpeedProfile:
 class ScheduledTrajectory:
     """A simulation along v(t): ``t`` (T,), ``v`` (T,), ``x`` (T, n), ``w``, ``w_hat``, ``e``, ``u``.
 
-    ``alpha`` is a proven bound on ||dw/dt|| along the trajectory (None when unknown).
+    ``alpha`` is a proven bound on ||dw/dt|| along the trajectory (None when unknown);
+    ``speed_rate`` a bound on |dv/dt| (None when unknown).
     """
 
     t: Array
@@ -319,6 +320,7 @@ class ScheduledTrajectory:
     compensate: bool
     rate_correction: bool
     alpha: float | None
+    speed_rate: float | None = None
 
     def check(self, schedule: Schedule) -> dict[str, Any]:
         """||[x; e](t)|| against the time-varying certificate's envelope
@@ -336,14 +338,23 @@ class ScheduledTrajectory:
         env = tv.M * decay * zn[0] + self.alpha * tv.bound_gain * (1.0 - decay)
         slack = 1e-6 * float(zn.max()) + 1e-15
         ratio = float(np.max(zn / (env + slack)))
-        applies = self.rate_correction or schedule.observer == "constant"
+        within_rate = (
+            tv.rate_bound is not None
+            and self.speed_rate is not None
+            and self.speed_rate <= tv.rate_bound
+        )
+        applies = self.rate_correction or schedule.observer == "constant" or within_rate
         ok = ratio <= 1.0 and self.compensate and applies
         reason = (
             "inside the time-varying envelope"
             if ok
             else (
                 f"ratio {ratio:.4g}"
-                + ("" if applies else "; the certificate needs the rate-corrected observer")
+                + (
+                    ""
+                    if applies
+                    else "; the certificate needs the rate-corrected observer (or a rate bound covering this speed profile)"
+                )
             )
         )
         return {"ok": ok, "ratio": ratio, "reason": reason}
@@ -496,6 +507,17 @@ def simulate_scheduled(
         alpha = _wind_rate_bound(schedule, float(wind_speed), profile, rate)
     elif w is not None:
         alpha = getattr(as_disturbance(w, nw), "alpha", None)
+    speed_rate = speed.max_rate if isinstance(speed, SpeedProfile) else None
     return ScheduledTrajectory(
-        t_grid, v_samples, Z[:, :n], ww, wh, wh - ww, uu, compensate, rate_correction, alpha
+        t_grid,
+        v_samples,
+        Z[:, :n],
+        ww,
+        wh,
+        wh - ww,
+        uu,
+        compensate,
+        rate_correction,
+        alpha,
+        speed_rate,
     )
