@@ -43,7 +43,7 @@ import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from . import lmi
-from .certify import CertificateArrays, DecayBounds, certify_arrays, verify_decay
+from .certify import CertificateArrays, DecayBounds, certify_arrays, lyapunov_many, verify_decay
 from .design import Design, check_weight, lqr_many
 from .errors import AssumptionError, InputError
 from .interval import IntervalFunction, to_enclosure
@@ -410,14 +410,9 @@ def _enclose(
 
 def _lyapunov_candidates(M: Array) -> Array:
     """P with M'P + PM = -I at each matrix of the stack (a candidate Lyapunov matrix)."""
-    out = np.empty_like(M)
-    for k in range(M.shape[0]):
-        try:
-            P = scipy.linalg.solve_continuous_lyapunov(M[k].T, -np.eye(M.shape[1]))
-            out[k] = 0.5 * (P + P.T)
-        except (np.linalg.LinAlgError, ValueError):
-            out[k] = np.eye(M.shape[1])
-    return out
+    P = lyapunov_many(M)
+    P[~np.isfinite(P).all(axis=(1, 2))] = np.eye(M.shape[1])
+    return P
 
 
 def _best(F: Enclosure, candidates: list[Array]) -> DecayBounds:
@@ -705,10 +700,15 @@ def _check_matching_between(
             proven[todo] = _full_row_rank(pi, a, b).reshape(todo.size, split).all(axis=1)
     frac = (np.arange(MATCH_SAMPLES) + 0.5) / MATCH_SAMPLES
     v = (lo[:, None] + frac[None, :] * np.diff(grid)[:, None]).ravel()
-    _, B, Bw = plant.linearize_many(**{parameter: v})
-    resid = np.linalg.norm(B @ (-np.linalg.pinv(B) @ Bw) + Bw, axis=(1, 2), ord=2)
-    nbw = np.linalg.norm(Bw, axis=(1, 2), ord=2)
-    bad = (~(resid <= MATCH_RTOL * nbw)).reshape(grid.size - 1, MATCH_SAMPLES)
+    bad = np.zeros((grid.size - 1, MATCH_SAMPLES), dtype=bool)
+    resid = np.zeros(v.size)
+    nbw = np.ones(v.size)
+    sample = np.repeat(~proven, MATCH_SAMPLES)  # only where it is not proven
+    if sample.any():
+        _, B, Bw = plant.linearize_many(**{parameter: v[sample]})
+        resid[sample] = np.linalg.norm(B @ (-np.linalg.pinv(B) @ Bw) + Bw, axis=(1, 2), ord=2)
+        nbw[sample] = np.linalg.norm(Bw, axis=(1, 2), ord=2)
+        bad = (~(resid <= MATCH_RTOL * nbw)).reshape(grid.size - 1, MATCH_SAMPLES)
     out = []
     for i, cert in enumerate(intervals):
         how = "proven" if proven[i] else "sampled"
@@ -833,13 +833,15 @@ def schedule(
     A, B, Bw = plant.linearize_many(**{parameter: g})
     report(0.05, "linearized")
     # Assumptions 2 and 3 at every grid point, before any work
-    checks = []
-    for k in range(g.size):
-        lp = LinearPlant(A[k], B[k], Bw[k], name=plant.name)
+    # the PBH test only where A has an eigenvalue that is not clearly stable
+    scale = np.maximum(1.0, np.abs(A).max(axis=(1, 2)) + np.abs(B).max(axis=(1, 2)))
+    suspect = np.linalg.eigvals(A).real.max(axis=1) >= -1e-6 * scale
+    for j in np.flatnonzero(suspect):
+        lp = LinearPlant(A[j], B[j], Bw[j], name=plant.name)
         try:
-            checks.append(check_stabilizable(lp))
+            check_stabilizable(lp)
         except AssumptionError as exc:
-            raise AssumptionError(f"at {parameter} = {g[k]:g}: {exc}") from None
+            raise AssumptionError(f"at {parameter} = {g[j]:g}: {exc}") from None
     Kw = -np.linalg.pinv(B) @ Bw
     resid = np.linalg.norm(B @ Kw + Bw, axis=(1, 2), ord=2) / np.linalg.norm(Bw, axis=(1, 2), ord=2)
     if np.any(resid > MATCH_RTOL):

@@ -20,7 +20,6 @@ from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
-import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from .disturbances import (
@@ -80,13 +79,27 @@ def _grid(t_final: float, dt: float) -> Array:
     return np.linspace(0.0, t_final, steps + 1)
 
 
+@dataclass(frozen=True)
+class _AtSpeed:
+    """What a disturbance spec needs of a plant (model, parameter values, nw), without a
+    linearization per speed."""
+
+    model: Any
+    parameters: dict[str, float]
+    nw: int
+
+
 def _per_speed(w: Any, schedule: Schedule, v: Array) -> list[AnyDisturbance]:
-    """One disturbance per speed: w itself, w(plant) for a callable of the plant, or a spec."""
+    """One disturbance per speed: a spec string built at each speed's parameters, or w itself."""
     nw = schedule.model.nw
     if isinstance(w, str):
-        return [parse_disturbance(w, schedule.plant_at(vk)) for vk in v]
-    if callable(w) and not isinstance(w, Disturbance) and getattr(w, "per_plant", False):
-        return [as_disturbance(w(schedule.plant_at(vk)), nw) for vk in v]
+        base = schedule.model.values
+        return [
+            parse_disturbance(
+                w, _AtSpeed(schedule.model, {**base, schedule.parameter: float(vk)}, nw)
+            )
+            for vk in v
+        ]
     d = as_disturbance(w, nw)
     return [d] * v.size
 
@@ -94,37 +107,56 @@ def _per_speed(w: Any, schedule: Schedule, v: Array) -> list[AnyDisturbance]:
 def _samples(dists: list[AnyDisturbance], t: Array) -> tuple[Array, Array]:
     """w and dw/dt at the output times for each speed: (N, T, nw) each.
 
-    Library disturbances that differ only in amplitude share one time profile, evaluated once.
+    Library disturbances that differ only in amplitude share one time profile, evaluated once
+    (through CasADi, which also gives dw/dt) and scaled by each amplitude.
     """
     tsym = ca.SX.sym("t")
-    cache: dict[int, tuple[Array, Array]] = {}
-    W, D = [], []
-    for dist in dists:
-        key = id(dist)
+    cache: dict[Any, tuple[Array, Array]] = {}
+    W = np.empty((len(dists), t.size, dists[0].nw))
+    D = np.empty_like(W)
+    for k, dist in enumerate(dists):
         if isinstance(dist, Disturbance):
-            unit = type(dist)(
-                np.ones(1),
-                **{
-                    k: getattr(dist, k)
-                    for k in dist.__dataclass_fields__
-                    if k not in ("amplitude", "label")
-                },
+            fields = tuple(
+                (name, getattr(dist, name))
+                for name in dist.__dataclass_fields__
+                if name not in ("amplitude", "label")
             )
-            key = hash((type(dist).__name__, repr(unit)))
+            key: Any = (type(dist), fields)
+        else:
+            key = id(dist)
         if key not in cache:
-            base = unit if isinstance(dist, Disturbance) else dist
+            base = type(dist)(np.ones(1), **dict(fields)) if isinstance(dist, Disturbance) else dist
             expr = ca.vertcat(base(tsym))
             fun = ca.Function("w", [tsym], [expr, ca.jacobian(expr, tsym)]).map(t.size)
             out = fun(t[None, :])
             cache[key] = (np.array(out[0]).T, np.array(out[1]).T)
         val, der = cache[key]
-        if isinstance(dist, Disturbance):
-            W.append(val * dist.amplitude)
-            D.append(der * dist.amplitude)
-        else:
-            W.append(val)
-            D.append(der)
-    return np.stack(W), np.stack(D)
+        amp = dist.amplitude if isinstance(dist, Disturbance) else 1.0
+        W[k], D[k] = val * amp, der * amp
+    return W, D
+
+
+def expm_many(A: Array, order: int = 16) -> Array:
+    """exp(A_k) for a stack of small matrices: scaling and squaring with a Taylor polynomial.
+
+    Each A_k is scaled by 2^-s_k so that ||A_k 2^-s_k||_1 <= 1/2, where the Taylor remainder of
+    degree ``order`` is below 1e-20 relative; then squared s_k times. Plain numpy matmul on the
+    whole stack (scipy's expm calls LAPACK per matrix, which is slow for many tiny matrices and
+    erratic when BLAS threads compete for the cores).
+    """
+    norm = np.abs(A).sum(axis=-2).max(axis=-1)
+    with np.errstate(divide="ignore"):
+        s = np.maximum(0, np.ceil(np.log2(np.maximum(norm, 1e-300) / 0.5))).astype(int)
+    X = A / (2.0**s)[:, None, None]
+    eye = np.broadcast_to(np.eye(A.shape[-1]), A.shape)
+    E, term = eye.copy(), eye.copy()
+    for j in range(1, order + 1):
+        term = term @ X / j
+        E = E + term
+    for j in range(int(s.max(initial=0))):
+        more = s > j
+        E[more] = E[more] @ E[more]
+    return E
 
 
 def _is_linear(schedule: Schedule) -> bool:
@@ -166,20 +198,20 @@ def _exact(
     Mg[:, :n, nz : nz + nw] = Bw
     for j in range(k - 1):
         Mg[:, nz + j * nw : nz + (j + 1) * nw, nz + (j + 1) * nw : nz + (j + 2) * nw] = np.eye(nw)
-    E = scipy.linalg.expm(Mg * h)
+    E = expm_many(Mg * h)
     Phi, Gam = E[:, :nz, :nz], E[:, :nz, nz:]  # Gam maps (d0, d1, d2, d3) to z(h)
     # cubic Hermite on each step from w and dw/dt at its ends: Taylor coefficients at its start
     w0, w1, m0, m1 = W[:, :-1], W[:, 1:], D[:, :-1], D[:, 1:]
     c2 = (3.0 * (w1 - w0) / h - 2.0 * m0 - m1) / h
     c3 = (2.0 * (w0 - w1) / h + m0 + m1) / h**2
     d = np.concatenate([w0, m0, 2.0 * c2, 6.0 * c3], axis=2)  # (N, T-1, 4 nw)
-    U = np.einsum("nij,ntj->nti", Gam, d)
+    U = d @ Gam.transpose(0, 2, 1)  # (N, T-1, nz)
     Z = np.empty((N, t.size, nz))
     Z[:, 0, :n] = x0
-    Z[:, 0, n:] = wh0 - np.einsum("nij,nj->ni", L, x0)  # p(0) = w_hat(0) - L x(0)
+    Z[:, 0, n:] = wh0 - (L @ x0[:, :, None])[:, :, 0]  # p(0) = w_hat(0) - L x(0)
     z = Z[:, 0]
     for i in range(t.size - 1):
-        z = np.einsum("nij,nj->ni", Phi, z) + U[:, i]
+        z = sum(Phi[:, :, j] * z[:, j, None] for j in range(nz)) + U[:, i]
         Z[:, i + 1] = z
     return Z
 
@@ -242,10 +274,8 @@ def simulate_batch(
         Z = _exact(schedule, vv, X0, WH0, W, D, t, compensate)
         K, Kw, L = schedule.gains_at(vv)
         x, p = Z[:, :, :n], Z[:, :, n:]
-        w_hat = p + np.einsum("nij,ntj->nti", L, x)
-        u = np.einsum("nij,ntj->nti", K, x) + (
-            np.einsum("nij,ntj->nti", Kw, w_hat) if compensate else 0.0
-        )
+        w_hat = p + x @ L.transpose(0, 2, 1)
+        u = x @ K.transpose(0, 2, 1) + (w_hat @ Kw.transpose(0, 2, 1) if compensate else 0.0)
         return BatchTrajectory(t, vv, x, W, w_hat, w_hat - W, u, compensate, "exact")
     runs = [
         simulate(
