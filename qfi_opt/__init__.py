@@ -40,6 +40,7 @@ from .errors import ModelError as ModelError
 from .errors import QfiError as QfiError
 from .errors import SolverError as SolverError
 from .plant import LinearPlant as LinearPlant
+from .report import report as report
 from .reproduce import reproduce as reproduce
 from .schedule import IntervalCertificate as IntervalCertificate
 from .schedule import Schedule as Schedule

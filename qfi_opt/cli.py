@@ -368,6 +368,55 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0 if s.certified else 1
 
 
+def _cmd_report(args: argparse.Namespace) -> int:
+    import signal
+
+    from .output import check_target
+    from .report import report
+
+    check_target(args.out, force=args.force)
+    speeds = _parse_speeds(args.speeds)
+    progress = _Progress(sys.stderr.isatty())
+
+    def _terminate(signum: int, frame: Any) -> NoReturn:
+        raise SystemExit(128 + signum)  # unwinds through atomic_dir, which removes its temp folder
+
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        r = report(
+            args.model,
+            speeds,
+            alpha=args.alpha,
+            out=args.out,
+            force=args.force,
+            parameter=args.parameter,
+            parameters=_parse_set(args.set),
+            disturbance=args.disturbance,
+            t_final=args.t_final,
+            dt=args.dt,
+            observer=args.observer,
+            progress=progress,
+        )
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    line = r.verdict + (f": {r.reason}" if r.reason else "")
+    print(f"{r.data['metadata']['model']['name']}: {speeds.size} speeds, {line}")
+    sim = r.data["simulation"]
+    if sim["all_ok"]:
+        how = "inside every certified bound"
+    elif not r.consistent:
+        how = "a run LEAVES a certified bound (see the report)"
+    else:
+        how = f"{len(sim['not_covered'])} of {speeds.size} runs not covered by the certificate"
+    ratio = sim["worst_error_ratio"]
+    print(
+        f"simulated check ({sim['disturbance']}): worst ||e|| / envelope "
+        f"{format(ratio, '.3g') if isinstance(ratio, float) else ratio}, {how}"
+    )
+    print(f"wrote {args.out}/" + f", {args.out}/".join(r.files))
+    return 0 if r.ok else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="qfi-opt", description="Quasi full information control: design, certify, simulate."
@@ -429,6 +478,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
     p.set_defaults(func=_cmd_sweep)
+    p = sub.add_parser(
+        "report", help="certification report over a speed range: report.html, certificate.json"
+    )
+    p.add_argument("model", metavar="MODEL", help="built-in model, model .py file or plant file")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a model parameter (repeatable)",
+    )
+    p.add_argument("--speeds", required=True, metavar="START:STOP:N", help="the grid, e.g. 5:60:56")
+    p.add_argument("--alpha", type=float, required=True, help="bound on ||dw/dt|| (Assumption 1)")
+    p.add_argument(
+        "--disturbance",
+        default="crosswind:vw=10,gust=2,t0=1",
+        metavar="SPEC",
+        help="disturbance of the simulated check (default crosswind:vw=10,gust=2,t0=1; "
+        "the forms of `simulate --disturbance`)",
+    )
+    p.add_argument("--parameter", default="v", help="the scheduling parameter (default v)")
+    p.add_argument(
+        "--observer",
+        choices=("scheduled", "constant"),
+        default="scheduled",
+        help="L scheduled with the speed, or one L for the whole range",
+    )
+    p.add_argument("--t-final", type=float, default=10.0, help="simulated time [s] (default 10)")
+    p.add_argument("--dt", type=float, default=0.01, help="output interval [s] (default 0.01)")
+    p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    p.set_defaults(func=_cmd_report)
     p = sub.add_parser("reproduce", help="reproduce the paper's Figs. 2, 3, 5 and its numbers")
     p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
     p.add_argument("--dt", type=float, default=0.01, help="output interval of the simulations [s]")

@@ -15,7 +15,14 @@ from numpy.typing import NDArray
 
 from .simulate import Trajectory
 
-__all__ = ["display_unit", "plot_error_envelope", "plot_responses"]
+__all__ = [
+    "display_unit",
+    "plot_bounds",
+    "plot_envelope_check",
+    "plot_error_envelope",
+    "plot_gains",
+    "plot_responses",
+]
 
 Array = NDArray[np.float64]
 
@@ -195,5 +202,106 @@ def plot_bounds(schedule: Any, path: Path) -> None:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _positive(y: Array) -> Array:
+    """y with non-positive and non-finite values masked (for log axes)."""
+    y = np.asarray(y, dtype=np.float64)
+    return np.where(np.isfinite(y) & (y > 0), y, np.nan)
+
+
+def plot_envelope_check(
+    v: Array,
+    *,
+    max_error: Array,
+    error_bound: Array,
+    sharp_error_bound: Array,
+    max_state: Array,
+    state_bound: Array,
+    sharp_state_bound: Array | None = None,
+    runs: Sequence[tuple[Trajectory, Array, Array | None, str]],
+    path: Path,
+    xlabel: str = "v",
+    alpha: float | None = None,
+) -> None:
+    """Certified bounds against simulated norms: per speed (top) and in time (bottom).
+
+    Top left: the worst simulated ||e|| at each speed against the certified error bound
+    alpha M / |beta| and the bound at the disturbance's own alpha (``sharp_error_bound``);
+    top right: the worst ||x|| after the transient against the state bound (and at the
+    disturbance's own alpha, ``sharp_state_bound``). Bottom: for each
+    (trajectory, certified envelope, envelope at the disturbance's alpha or None, title) in
+    ``runs``, ||e(t)|| against the envelopes of eq. (8). Log scales; zeros are not drawn.
+    """
+    plt = _pyplot()
+    ncol = max(len(runs), 1)
+    fig = plt.figure(figsize=(13.0, 7.4))
+    gs = fig.add_gridspec(2, 2 * ncol)
+    a_txt = f" (alpha = {alpha:g})" if alpha is not None else ""
+    ax = fig.add_subplot(gs[0, :ncol])
+    ax.plot(v, _positive(error_bound), "-", color="k", lw=1.6, label=f"certified bound{a_txt}")
+    ax.plot(
+        v,
+        _positive(sharp_error_bound),
+        "--",
+        color="0.45",
+        lw=1.2,
+        label="bound at the disturbance's own alpha",
+    )
+    ax.plot(v, _positive(max_error), "o", ms=3.5, color="C0", label="simulated max ||e(t)||")
+    ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("||w_hat - w||")
+    ax.set_title("Estimation error at each grid speed", fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7.5, loc="best")
+    ax = fig.add_subplot(gs[0, ncol:])
+    ax.plot(v, _positive(state_bound), "-", color="k", lw=1.6, label=f"certified bound{a_txt}")
+    if sharp_state_bound is not None:
+        ax.plot(
+            v,
+            _positive(sharp_state_bound),
+            "--",
+            color="0.45",
+            lw=1.2,
+            label="bound at the disturbance's own alpha",
+        )
+    ax.plot(v, _positive(max_state), "s", ms=3.5, color="C1", label="simulated max ||x(t)|| (late)")
+    ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("||x||")
+    ax.set_title("State after the transient at each grid speed", fontsize=10)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7.5, loc="best")
+    for j, (traj, env, sharp, title) in enumerate(runs):
+        ax = fig.add_subplot(gs[1, 2 * j : 2 * j + 2])
+        e_norm = _positive(np.linalg.norm(traj.e, axis=1))
+        ax.plot(traj.t, _positive(env), "-", color="k", lw=1.4, label="certified envelope (8)")
+        if sharp is not None:
+            ax.plot(
+                traj.t,
+                _positive(sharp),
+                "--",
+                color="0.45",
+                lw=1.2,
+                label="envelope at the disturbance's own alpha",
+            )
+        ax.plot(traj.t, e_norm, "-", color="C0", lw=1.4, label="simulated ||e(t)||")
+        ax.set_yscale("log")
+        peak = np.nanmax(e_norm) if np.isfinite(e_norm).any() else np.nan
+        top = np.nanmax(_positive(env)) if np.isfinite(_positive(env)).any() else np.nan
+        if np.isfinite(peak) and np.isfinite(top):
+            ax.set_ylim(min(peak, top) * 1e-3, max(peak, top) * 5.0)  # the decay tail is cut
+        ax.set_xlabel("time [s]")
+        if j == 0:
+            ax.set_ylabel("||w_hat - w||")
+            handles, labels = ax.get_legend_handles_labels()
+        ax.set_title(title, fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+    if runs:
+        fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0.0, 0.04 if runs else 0.0, 1.0, 1.0))
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -59,6 +59,7 @@ def _check_layout(names: set[str]) -> None:
     assert "models" not in top_level, "a top-level package 'models' is installed"
     assert "tests" not in top_level and "benchmarks" not in top_level
     assert "qfi_opt/py.typed" in names
+    assert "qfi_opt/certificate.schema.json" in names  # the report's JSON Schema is package data
 
 
 @pytest.mark.skipif(_can_build_wheels() is not None, reason=str(_can_build_wheels()))

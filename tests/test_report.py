@@ -1,0 +1,578 @@
+"""The bound certification report (qfi_opt.report): certificate.json against its schema and
+against recomputed values, determinism, atomic writing, the ``report`` subcommand, and the page
+in a real headless browser."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import importlib
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import qfi_opt
+from qfi_opt import figures, load_model, schedule, simulate
+from qfi_opt.cli import main
+from qfi_opt.disturbances import parse_disturbance
+from qfi_opt.errors import InputError
+
+report_module = importlib.import_module("qfi_opt.report")  # qfi_opt.report is the function
+
+#: A short grid and horizon keep the suite fast (the README's run is 5:60:56 over 10 s).
+GRID = np.linspace(5.0, 60.0, 6)
+ALPHA = 0.1
+T_FINAL, DT = 5.0, 0.01
+SPEC = report_module.DEFAULT_DISTURBANCE
+#: exit status of every user mistake (qfi_opt.cli.EXIT_USAGE).
+USAGE = 2
+#: error_bound = alpha M / |beta| holds up to the upward rounding of the certified product.
+BOUND_RTOL = 1e-12
+#: eigenvalues from the JSON against numpy's of the same matrices (printed with repr: exact).
+EIG_RTOL = 1e-12
+#: the exact discretisation (cubic Hermite w) against CVODES at rtol 1e-10, dt = 0.01.
+SIM_RTOL = 1e-4
+#: seconds the headless browser may take for one page.
+BROWSER_TIMEOUT = 120
+#: the verdict box's background colours (report.py's CSS: --okbg, --badbg), as RGB in [0, 1].
+OK_BG = np.array([0xE8, 0xF5, 0xEC]) / 255.0
+
+
+def _run(out: Path, **kw: Any) -> Any:
+    opts: dict[str, Any] = {"alpha": ALPHA, "t_final": T_FINAL, "dt": DT}
+    opts.update(kw)
+    return qfi_opt.report("four_wheel_steering", opts.pop("speeds", GRID), out=out, **opts)
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Any]:
+    out = tmp_path_factory.mktemp("report") / "fws"
+    return out, _run(out)
+
+
+@pytest.fixture(scope="module")
+def data(written: tuple[Path, Any]) -> dict[str, Any]:
+    return json.loads((written[0] / "certificate.json").read_text(encoding="utf-8"))
+
+
+def _one_error_line(err: str, match: str) -> None:
+    assert err.endswith("\n") and err.count("\n") == 1, err
+    assert err.startswith("qfi-opt: error: "), err
+    assert match in err, err
+
+
+# --- the files and the schema ---------------------------------------------------------------------
+def test_files_written(written):
+    out, res = written
+    names = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())
+    assert names == sorted(res.files)
+    assert set(names) == {
+        "certificate.json",
+        "report.html",
+        "figures/gains.png",
+        "figures/bounds.png",
+        "figures/responses.png",
+        "figures/envelope.png",
+    }
+    assert res.ok and res.certified and res.consistent
+    assert res.verdict == "Certified for every v in [5, 60] m/s"
+    assert res.data == json.loads((out / "certificate.json").read_text(encoding="utf-8"))
+
+
+def test_schema_ships_with_the_package():
+    import importlib.resources
+
+    text = (importlib.resources.files("qfi_opt") / "certificate.schema.json").read_text("utf-8")
+    assert json.loads(text) == report_module.certificate_schema()
+
+
+def test_certificate_follows_its_schema(data):
+    jsonschema = pytest.importorskip("jsonschema")
+    schema = report_module.certificate_schema()
+    jsonschema.Draft202012Validator.check_schema(schema)
+    jsonschema.Draft202012Validator(schema).validate(data)
+    report_module.validate_certificate(data)  # the package's own validator agrees
+
+
+def _keywords(node: Any, out: set[str]) -> set[str]:
+    """The schema keywords used anywhere (names under properties/$defs are not keywords)."""
+    if isinstance(node, dict):
+        for key, val in node.items():
+            out.add(key)
+            if key in ("properties", "$defs"):
+                for sub in val.values():
+                    _keywords(sub, out)
+            else:
+                _keywords(val, out)
+    elif isinstance(node, list):
+        for item in node:
+            _keywords(item, out)
+    return out
+
+
+def test_schema_uses_only_what_the_builtin_validator_knows():
+    assert _keywords(report_module.certificate_schema(), set()) <= report_module.SCHEMA_KEYWORDS
+
+
+def _broken(data: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    cases = []
+    d = copy.deepcopy(data)
+    del d["metadata"]["created"]
+    cases.append(("missing created", d))
+    d = copy.deepcopy(data)
+    d["speeds"][0]["K"] = "not a matrix"
+    cases.append(("K not a matrix", d))
+    d = copy.deepcopy(data)
+    d["speeds"][1]["surprise"] = 1
+    cases.append(("unexpected key", d))
+    d = copy.deepcopy(data)
+    d["metadata"]["model"]["source"] = "/home/someone/model.py"
+    cases.append(("a path with folders", d))
+    d = copy.deepcopy(data)
+    d["verdict"]["error_bound"] = "large"
+    cases.append(("bound neither number nor inf", d))
+    d = copy.deepcopy(data)
+    d["schema_version"] = 2
+    cases.append(("another version", d))
+    d = copy.deepcopy(data)
+    d["simulation"]["rows"][0]["ok"] = "yes"
+    cases.append(("ok not a boolean", d))
+    return cases
+
+
+def test_schema_rejects_broken_certificates(data):
+    jsonschema = pytest.importorskip("jsonschema")
+    validator = jsonschema.Draft202012Validator(report_module.certificate_schema())
+    for what, doc in _broken(data):
+        assert not validator.is_valid(doc), what
+        with pytest.raises(InputError, match="does not follow its schema"):
+            report_module.validate_certificate(doc)
+
+
+# --- values against recomputed ones ---------------------------------------------------------------
+@pytest.fixture(scope="module")
+def recomputed() -> Any:
+    return schedule(load_model("four_wheel_steering"), "v", GRID, alpha=ALPHA)
+
+
+def test_rows_equal_the_schedule(data, recomputed):
+    s = recomputed
+    rows = data["speeds"]
+    assert [r["v"] for r in rows] == GRID.tolist()
+    for k, r in enumerate(rows):
+        # the same computation: equal to the last bit
+        assert np.array_equal(r["K"], s.K[k])
+        assert np.array_equal(r["Kw"], s.Kw[k])
+        assert np.array_equal(r["L"], s.L[k])
+        assert r["M"] == s.M[k] and r["beta"] == s.beta[k]
+        assert r["verified"] is True
+        # Theorem 1: error_bound = alpha M / |beta|
+        assert r["error_bound"] == pytest.approx(ALPHA * r["M"] / abs(r["beta"]), rel=BOUND_RTOL)
+        assert r["state_bound"] == pytest.approx(ALPHA * r["state_gain"], rel=BOUND_RTOL)
+        for key, mat in (
+            ("eig_A_BK", s.A[k] + s.B[k] @ s.K[k]),
+            ("eig_minus_L_Bw", -s.L[k] @ s.Bw[k]),
+        ):
+            got = np.sort_complex(np.array([complex(a, b) for a, b in r[key]]))
+            want = np.sort_complex(np.linalg.eigvals(mat))
+            np.testing.assert_allclose(got, want, rtol=EIG_RTOL)
+            assert np.all(got.real < 0)  # Hurwitz, as the certificate says
+
+
+def test_intervals_and_time_varying_equal_the_schedule(data, recomputed):
+    s = recomputed
+    assert len(data["intervals"]) == GRID.size - 1
+    for got, c in zip(data["intervals"], s.intervals, strict=True):
+        assert (got["lo"], got["hi"], got["verified"]) == (c.lo, c.hi, c.verified)
+        assert got["error_gain"] == c.error_gain
+        assert got["matching"] == getattr(c, "matching", "")
+        assert got["error_bound"] == pytest.approx(ALPHA * c.error_gain, rel=BOUND_RTOL)
+    assert data["verdict"]["certified"] is s.certified is True
+    assert data["verdict"]["error_bound"] == pytest.approx(
+        ALPHA * s.interval_error_gain, rel=BOUND_RTOL
+    )
+    tv = data["time_varying"]
+    assert tv["verified"] is s.time_varying.verified
+    assert tv["bound"] == pytest.approx(ALPHA * s.time_varying.bound_gain, rel=BOUND_RTOL)
+
+
+def test_metadata(data):
+    md = data["metadata"]
+    assert md["alpha"] == ALPHA
+    assert md["model"]["name"] == "four_wheel_steering"
+    assert md["model"]["source_kind"] == "builtin"
+    assert md["model"]["sha256"] == load_model("four_wheel_steering").source_sha256
+    assert md["weights"] == {"Q": [[1.0, 0.0], [0.0, 1.0]], "R": [[2.0, 0.0], [0.0, 2.0]]}
+    params = {p["name"]: p for p in md["model"]["parameters"]}
+    assert params["v"]["scheduled"] is True and params["v"]["value"] is None
+    assert params["m"]["value"] == 1500.0 and params["m"]["unit"] == "kg"
+    assert params["m"]["source"].startswith("paper sec. 5.2")
+    assert md["certification"]["solver_settings"] == dict(
+        sorted(qfi_opt.sdp.CLARABEL_SETTINGS.items())
+    )
+    assert md["versions"]["qfi_opt"] == qfi_opt.__version__
+    assert md["simulation"]["method"] == "exact"
+    assert md["simulation"]["response_speeds"] == [5.0, 27.0, 60.0]
+
+
+def test_simulated_check_against_an_independent_simulation(data, recomputed):
+    """The report simulates by the exact discretisation; CVODES gives the same worst ||e||."""
+    s = recomputed
+    rows = data["simulation"]["rows"]
+    assert data["simulation"]["all_ok"] is True
+    for k in (0, 3):
+        v = float(GRID[k])
+        dist = parse_disturbance(SPEC, s.plant_at(v))
+        tr = simulate(s.design_at(v), x0=[0.0, 0.0], w=dist, t_final=T_FINAL, dt=DT)
+        row = rows[k]
+        assert row["v"] == v and row["applies"] is True and row["ok"] is True
+        assert row["alpha_disturbance"] == pytest.approx(dist.alpha, rel=1e-12)
+        e_max = float(np.max(np.linalg.norm(tr.e, axis=1)))
+        assert row["max_error"] == pytest.approx(e_max, rel=SIM_RTOL)
+        assert row["error_bound"] == data["speeds"][k]["error_bound"]
+        assert 0 < row["error_ratio"] <= 1.0
+        # at the gust's own alpha the envelope of eq. (8) is nearly reached: a sharp test
+        assert 0.5 < row["sharp_error_ratio"] <= 1.0
+        assert row["sharp_state_ratio"] <= 1.0
+
+
+def test_disturbance_beyond_alpha_is_said(tmp_path):
+    """With alpha below the gust's own rate the certified bounds do not cover the runs."""
+    res = _run(tmp_path / "r", alpha=1e-7, speeds=GRID[:3], t_final=4.0)
+    sim = res.data["simulation"]
+    assert sim["not_covered"] == GRID[:3].tolist()
+    assert all(not r["applies"] and not r["ok"] for r in sim["rows"])
+    assert all("exceeds the certified" in r["reason"] for r in sim["rows"])
+    assert res.certified and res.consistent  # not covered is not a contradiction
+    page = (tmp_path / "r" / "report.html").read_text(encoding="utf-8")
+    assert "the certified bounds do not cover those runs" in page
+
+
+NONLINEAR_MODEL = """
+from dataclasses import dataclass
+from typing import Any
+
+from qfi_opt.symbolic import Signal, parameter
+
+NAME = "cubic"
+STATES = (Signal("x", "1", "state"),)
+INPUTS = (Signal("u", "1", "input"),)
+DISTURBANCES = (Signal("w", "1", "disturbance"),)
+WEIGHTS = {"Q": [[1.0]], "R": [[1.0]]}
+
+
+@dataclass(frozen=True)
+class Parameters:
+    v: float = parameter(1.0, "1/s", "drift", source="test", lower=0.0)
+
+
+def f(x: Any, u: Any, w: Any, p: Parameters) -> Any:
+    return p.v * x[0] - 0.1 * x[0] ** 3 + u[0] + w[0]
+"""
+
+
+def test_nonlinear_model_is_simulated_but_not_covered(tmp_path):
+    """A nonlinear f is simulated by the integrator; its certificate is the linearization's."""
+    path = tmp_path / "cubic.py"
+    path.write_text(NONLINEAR_MODEL, encoding="utf-8")
+    res = qfi_opt.report(
+        path, [0.5, 1.0, 2.0], alpha=1.0, out=tmp_path / "r", disturbance="sin:amp=0.5",
+        t_final=3.0, dt=0.01,
+    )  # fmt: skip
+    assert res.certified and res.consistent
+    assert res.data["metadata"]["simulation"]["method"] == "integrator"
+    rows = res.data["simulation"]["rows"]
+    assert all(not r["applies"] and not r["ok"] and not r["contradicts"] for r in rows)
+    assert all(r["reason"].startswith("the model is nonlinear") for r in rows)
+
+
+# --- determinism ------------------------------------------------------------------------------
+_CREATED = re.compile(r'"created": "[^"]*"')
+
+
+def test_same_input_gives_the_same_certificate(written, tmp_path, monkeypatch):
+    first = (written[0] / "certificate.json").read_text(encoding="utf-8")
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "86400")
+    _run(tmp_path / "again")
+    second = (tmp_path / "again" / "certificate.json").read_text(encoding="utf-8")
+    assert '"created": "1970-01-02T00:00:00Z"' in second
+    assert len(_CREATED.findall(first)) == 1  # the time of the run is kept in one field
+    assert _CREATED.sub('"created": ""', first) == _CREATED.sub('"created": ""', second)
+    # ... and no other field holds a time or this machine's paths
+    assert not re.search(r"\d{4}-\d\d-\d\dT\d\d:\d\d", _CREATED.sub("", first))
+    for root in {str(Path.home()), str(tmp_path), str(written[0]), os.getcwd()}:
+        assert root not in first
+
+
+def test_source_date_epoch_is_checked(tmp_path, monkeypatch):
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "yesterday")
+    with pytest.raises(InputError, match="SOURCE_DATE_EPOCH"):
+        _run(tmp_path / "r", speeds=GRID[:2])
+    assert not (tmp_path / "r").exists()
+
+
+# --- atomic writing -------------------------------------------------------------------------------
+def test_existing_folder_refused_before_any_work(tmp_path, monkeypatch):
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "mine.txt").write_text("keep")
+
+    def no_work(*args: Any, **kwargs: Any) -> Any:
+        raise AssertionError("work started before the output folder was checked")
+
+    monkeypatch.setattr(report_module, "schedule", no_work)
+    with pytest.raises(InputError, match="already exists; pass --force"):
+        _run(out)
+    assert [p.name for p in out.iterdir()] == ["mine.txt"]
+
+
+def test_failure_mid_run_leaves_nothing(tmp_path, monkeypatch):
+    def broken(*args: Any, **kwargs: Any) -> None:
+        raise RuntimeError("injected failure while plotting")
+
+    monkeypatch.setattr(figures, "plot_responses", broken)
+    with pytest.raises(RuntimeError, match="injected"):
+        _run(tmp_path / "sub" / "r", speeds=GRID[:2])
+    assert list(tmp_path.iterdir()) == []  # no report, no temporary folder, no parent made
+
+
+def test_interrupt_leaves_nothing(tmp_path, monkeypatch):
+    def interrupted(*args: Any, **kwargs: Any) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(figures, "plot_envelope_check", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _run(tmp_path / "r", speeds=GRID[:2])
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_sigterm_during_the_cli_run_leaves_nothing(tmp_path, monkeypatch):
+    """The CLI turns SIGTERM into SystemExit, so the temporary folder is removed."""
+
+    def terminated(*args: Any, **kwargs: Any) -> None:
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(figures, "plot_gains", terminated)
+    before = signal.getsignal(signal.SIGTERM)
+    out = tmp_path / "r"
+    with pytest.raises(SystemExit) as exc:
+        main(["report", "four_wheel_steering", "--speeds", "5:60:2", "--alpha", "0.1",
+              "--t-final", "2", "--out", str(out)])  # fmt: skip
+    assert exc.value.code == 128 + signal.SIGTERM
+    assert list(tmp_path.iterdir()) == []
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler is restored
+
+
+def test_force_replaces(tmp_path):
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+    _run(out, speeds=GRID[:2], t_final=2.0, force=True)
+    assert not (out / "old.txt").exists()
+    assert (out / "certificate.json").is_file()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]
+
+
+# --- the command line -----------------------------------------------------------------------------
+def test_cli_report(tmp_path, capsys):
+    out = tmp_path / "r"
+    argv = ["report", "four_wheel_steering", "--speeds", "5:60:3", "--alpha", "0.1",
+            "--t-final", "4", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    stdout = capsys.readouterr().out
+    assert "four_wheel_steering: 3 speeds, Certified for every v in [5, 60] m/s" in stdout
+    assert f"wrote {out}/certificate.json, {out}/report.html" in stdout
+    data = json.loads((out / "certificate.json").read_text(encoding="utf-8"))
+    assert [r["v"] for r in data["speeds"]] == [5.0, 32.5, 60.0]
+    assert data["metadata"]["simulation"]["disturbance"] == SPEC
+    # an existing folder: one line, exit 2, nothing changed
+    before = (out / "certificate.json").read_bytes()
+    assert main(argv) == USAGE
+    _one_error_line(capsys.readouterr().err, "already exists; pass --force")
+    assert (out / "certificate.json").read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    ("args", "match"),
+    [
+        (["--speeds", "5:60", "--alpha", "0.1"], "--speeds expects START:STOP:N"),
+        (["--speeds", "60:5:4", "--alpha", "0.1"], "STOP > START"),
+        (["--speeds", "0:60:4", "--alpha", "0.1"], "must be > 0"),
+        (["--speeds", "5:60:4", "--alpha", "-1"], "alpha"),
+        (["--speeds", "5:60:4", "--alpha", "0.1", "--set", "m=-3"], "parameter m"),
+        (
+            ["--speeds", "5:60:4", "--alpha", "0.1", "--disturbance", "hail:3"],
+            "unknown disturbance",
+        ),
+        (["--speeds", "5:60:4", "--alpha", "0.1", "--t-final", "1", "--dt", "0.3"], "whole number"),
+        (["--speeds", "5:60:4", "--alpha", "0.1", "--parameter", "speed"], "no parameter 'speed'"),
+    ],
+)
+def test_cli_errors_are_one_line(tmp_path, capsys, args, match):
+    out = tmp_path / "r"
+    assert main(["report", "four_wheel_steering", *args, "--out", str(out)]) == USAGE
+    _one_error_line(capsys.readouterr().err, match)
+    assert not out.exists()
+
+
+def test_cli_model_without_the_default_disturbance(tmp_path, capsys, user_model_file):
+    # a model without a speed parameter, then a scheduled one without a crosswind
+    assert main(["report", "scalar_input", "--speeds", "1:2:2", "--alpha", "1", "--out",
+                 str(tmp_path / "a")]) == USAGE  # fmt: skip
+    _one_error_line(capsys.readouterr().err, "has no parameter 'v'")
+    assert main(["report", str(user_model_file), "--parameter", "b", "--speeds", "1:2:2",
+                 "--alpha", "1", "--out", str(tmp_path / "b")]) == USAGE  # fmt: skip
+    _one_error_line(capsys.readouterr().err, "crosswind")
+    assert list(tmp_path.glob("*")) == [user_model_file]
+
+
+def test_cli_user_model_with_its_own_disturbance(tmp_path, capsys, user_model_file):
+    out = tmp_path / "r"
+    argv = ["report", str(user_model_file), "--parameter", "b", "--speeds", "1:3:3",
+            "--alpha", "1", "--disturbance", "sin:amp=0.5,omega=1", "--t-final", "4",
+            "--out", str(out)]  # fmt: skip
+    assert main(argv) == 0
+    data = json.loads((out / "certificate.json").read_text(encoding="utf-8"))
+    assert data["metadata"]["model"]["source_kind"] == "file"
+    assert data["metadata"]["model"]["source"] == user_model_file.name  # no folders
+    assert str(tmp_path) not in (out / "certificate.json").read_text(encoding="utf-8")
+    assert data["simulation"]["all_ok"] is True
+    capsys.readouterr()
+
+
+def test_cli_missing_alpha_is_a_usage_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["report", "four_wheel_steering", "--speeds", "5:60:4", "--out", str(tmp_path / "r")])
+    assert exc.value.code == USAGE
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("qfi-opt report: error: "), err
+    assert "--alpha" in err
+
+
+def test_cli_not_certified_exits_1(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(qfi_opt.Schedule, "certified", property(lambda self: False))
+    monkeypatch.setattr(qfi_opt.Schedule, "why_not", lambda self: "[5, 60]: injected reason")
+    out = tmp_path / "r"
+    argv = ["report", "four_wheel_steering", "--speeds", "5:60:2", "--alpha", "0.1",
+            "--t-final", "2", "--out", str(out)]  # fmt: skip
+    assert main(argv) == 1
+    assert "Not certified: [5, 60]: injected reason" in capsys.readouterr().out
+    page = (out / "report.html").read_text(encoding="utf-8")
+    assert 'class="verdict bad"' in page and "injected reason" in page
+    data = json.loads((out / "certificate.json").read_text(encoding="utf-8"))
+    assert data["verdict"]["certified"] is False and data["verdict"]["ok"] is False
+
+
+# --- the page -------------------------------------------------------------------------------------
+def test_html_is_self_contained_and_escaped(written, tmp_path):
+    page = (written[0] / "report.html").read_text(encoding="utf-8")
+    assert page.index('id="verdict"') < page.index('id="speeds"') < page.index('id="figures"')
+    assert "Certified for every v in [5, 60] m/s" in page
+    assert "<script" not in page.lower() and "<link" not in page.lower()
+    assert "@import" not in page and "url(" not in page
+    for attr in re.findall(r'(?:src|href)="([^"]*)"', page):
+        assert attr.startswith(("data:image/png;base64,", "#")), attr[:60]
+    assert page.count("data:image/png;base64,") == len(report_module.FIGURES)
+    assert "@media print" in page
+    # text from the model is escaped: a parameter's doc with markup stays text
+    model = load_model("four_wheel_steering")
+    info = tuple(
+        dataclasses.replace(p, doc="<b>mass</b> & more") if p.name == "m" else p
+        for p in model.parameter_info
+    )
+    odd = dataclasses.replace(model, parameter_info=info)
+    res = qfi_opt.report(odd, GRID[:2], alpha=ALPHA, out=tmp_path / "odd", t_final=2.0)
+    text = (res.out / "report.html").read_text(encoding="utf-8")
+    assert "&lt;b&gt;mass&lt;/b&gt; &amp; more" in text and "<b>mass</b>" not in text
+
+
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser"):
+        found = shutil.which(name)
+        if found:
+            return found
+    return "/usr/bin/chromium" if os.access("/usr/bin/chromium", os.X_OK) else None
+
+
+def _browser() -> str:
+    exe = _chromium()
+    if exe is None:
+        reason = "no chromium found (apt-get install chromium; .ci/run installs it)"
+        if os.environ.get("QFI_REQUIRE_BROWSER") == "1":
+            pytest.fail(f"QFI_REQUIRE_BROWSER=1 but {reason}")
+        pytest.skip(reason)
+    return exe
+
+
+_CONSOLE = re.compile(r":(?:INFO|WARNING|ERROR|FATAL):CONSOLE[^\]]*\] (.*)")
+
+
+def _screenshot(exe: str, page: Path, png: Path, profile: Path) -> list[str]:
+    """Render ``page`` headless into ``png``; returns the page's console messages."""
+    cmd = [
+        exe,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={profile}",
+        "--enable-logging=stderr",
+        "--v=0",
+        f"--screenshot={png}",
+        "--window-size=1280,2000",
+        page.resolve().as_uri(),
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=BROWSER_TIMEOUT, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return _CONSOLE.findall(proc.stderr)
+
+
+def test_page_in_a_headless_browser(written, tmp_path):
+    """Open report.html in Debian's chromium, take a screenshot and check the console.
+
+    Console messages: with ``--enable-logging=stderr --v=0`` chromium writes every console
+    message of the page (console.log/error, uncaught exceptions) to stderr as a line
+    ``...:INFO:CONSOLE(line)] "message", source: URL (line)``. The report has no script, so any
+    such line is a failure. So that a change of chromium's log format cannot make this check
+    pass silently, the same command is first run on a page with a known console error and an
+    uncaught exception, which must be found. That the page loads nothing from the network is
+    checked on its source (test_html_is_self_contained_and_escaped).
+    """
+    import matplotlib.image
+
+    exe = _browser()
+    probe = tmp_path / "probe.html"
+    probe.write_text(
+        '<!DOCTYPE html><html><body><p>probe</p><script>console.error("probe-error");'
+        "no_such_function();</script></body></html>",
+        encoding="utf-8",
+    )
+    found = _screenshot(exe, probe, tmp_path / "probe.png", tmp_path / "profile-probe")
+    assert any("probe-error" in m for m in found), found
+    assert any("Uncaught" in m for m in found), found
+
+    png = tmp_path / "report.png"
+    messages = _screenshot(exe, written[0] / "report.html", png, tmp_path / "profile")
+    assert messages == []
+    img = matplotlib.image.imread(png)[..., :3]
+    assert img.shape == (2000, 1280, 3)
+    assert img.std() > 0.05  # not blank
+    colours = np.unique((img.reshape(-1, 3) * 255).round().astype(np.uint8), axis=0)
+    assert len(colours) > 500  # text, tables and figures, not a flat page
+    assert (img < 0.95).any(axis=2).mean() > 0.05  # not all white
+    # the verdict's green box is drawn near the top of the page
+    top = img[:400]
+    green = np.all(np.abs(top - OK_BG) < 0.02, axis=2)
+    assert green.mean() > 0.05, green.mean()
