@@ -39,16 +39,14 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .certify import Certificate
-from .design import Design
 from .disturbances import AnyDisturbance, as_disturbance, parse_disturbance
 from .errors import InputError
 from .lmi import DELTA
 from .output import atomic_dir, check_target, jsonable
 from .schedule import Schedule, schedule
 from .sdp import CLARABEL_SETTINGS
-from .simulate import ATOL, CHECK_RTOL, RTOL, Trajectory
-from .sweep import BatchTrajectory, simulate_batch
+from .simulate import ATOL, CHECK_RTOL, RTOL, Trajectory, output_grid
+from .sweep import simulate_batch
 from .symbolic import SymbolicPlant, load_model
 
 __all__ = [
@@ -329,22 +327,6 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def _check_time(t_final: float, dt: float) -> tuple[float, float]:
-    """t_final and dt as the simulation will take them, checked before any work."""
-    try:
-        tf, h = float(t_final), float(dt)
-    except (TypeError, ValueError):
-        raise InputError("t_final and dt must be numbers") from None
-    if not (math.isfinite(tf) and tf > 0):
-        raise InputError(f"t_final must be a positive number of seconds; got {t_final}")
-    if not (math.isfinite(h) and 0 < h <= tf):
-        raise InputError(f"dt must be positive and at most t_final; got {dt}")
-    steps = round(tf / h)
-    if abs(steps * h - tf) > 1e-9 * tf:
-        raise InputError(f"t_final = {tf:g} must be a whole number of steps dt = {h:g}")
-    return tf, h
-
-
 def _model_source(model: SymbolicPlant) -> tuple[str, str]:
     """(kind, name) of where the model came from, without this machine's paths."""
     src = model.source
@@ -354,84 +336,15 @@ def _model_source(model: SymbolicPlant) -> tuple[str, str]:
 
 
 # --- helpers: assembling results from the public pieces ------------------------------------------
-def _certificate_at(s: Schedule, k: int, design: Design, alpha: float) -> Certificate:
-    """The schedule's pointwise certificate at grid point k as a Certificate for alpha.
-
-    Assembled from the schedule's own (M, beta) and per-unit-alpha gains (no new proof): the
-    Theorem 1 and state bounds at grid point k scale linearly in alpha.
-    """
-    pts = s.points
-    ell_gain = float(pts.ellipsoid.gain[k])
-    finite_ell = math.isfinite(ell_gain)
-    bounds = {"cascade": float(pts.cascade_gain[k]) * alpha, "ellipsoid": ell_gain * alpha}
-    l1_state = getattr(pts, "state_l1_gain", None)  # the L1 bounds, where the schedule has them
-    if l1_state is not None and math.isfinite(float(l1_state[k])):
-        bounds["l1"] = float(l1_state[k]) * alpha
-    l1_error = getattr(pts, "error_l1_gain", None)
-    fields: dict[str, Any] = {
-        "design": design,
-        "alpha": alpha,
-        "M": float(pts.observer.M[k]),
-        "beta": float(pts.observer.beta[k]),
-        "error_bound": float(pts.error_gain[k]) * alpha,
-        "state_bound": min(bounds.values()),
-        "state_bounds": bounds,
-        "observer": pts.observer.at(k),
-        "closed_loop": pts.closed_loop.at(k),
-        "ellipsoid_Q": pts.ellipsoid.Q[k] if finite_ell else None,
-        "ellipsoid_rate": float(pts.ellipsoid.rate[k]) if finite_ell else None,
-        "w_max": None,
-        "BKw_norm": float(pts.BKw_norm[k]),
-        "error_bound_l1": (
-            float(l1_error[k]) * alpha
-            if l1_error is not None and math.isfinite(float(l1_error[k]))
-            else None
-        ),
-        "verified": bool(pts.verified[k]),
-    }
-    known = {f.name for f in dataclasses.fields(Certificate)}
-    return Certificate(**{key: val for key, val in fields.items() if key in known})
-
-
-def _trajectory(b: BatchTrajectory, k: int, design: Design, dist: AnyDisturbance) -> Trajectory:
-    """Row k of a batch as a Trajectory (for Trajectory.check and the response figures)."""
-    scale = max(float(np.abs(b.x[k, 0]).max(initial=0.0)), float(np.abs(b.w[k]).max(initial=0.0)))
-    return Trajectory(
-        t=b.t,
-        x=b.x[k],
-        w=b.w[k],
-        w_hat=b.w_hat[k],
-        e=b.e[k],
-        u=b.u[k],
-        compensate=b.compensate,
-        design=design,
-        disturbance=dist,
-        atol=ATOL * (scale if scale > 0 else 1.0),
-    )
-
-
-def _batch(
-    s: Schedule, v: Array, w: Any, x0: Array, tf: float, dt: float, compensate: bool
-) -> BatchTrajectory:
-    """simulate_batch by the exact discretisation, or the integrator for a nonlinear model."""
-    kw: dict[str, Any] = {"v": v, "x0": x0, "w": w, "t_final": tf, "dt": dt}
-    try:
-        return simulate_batch(s, **kw, compensate=compensate, method="exact")
-    except InputError:
-        # the exact path refuses a nonlinear f; any other input error recurs on this call
-        return simulate_batch(s, **kw, compensate=compensate, method="integrator")
-
-
 def _speed_check(
     s: Schedule,
     k: int,
     tr: Trajectory,
-    design: Design,
     alpha: float,
     dist: AnyDisturbance,
     linear: bool,
 ) -> SpeedCheck:
-    cert = _certificate_at(s, k, design, alpha)
+    cert = s.certificate_at(k, alpha)
     chk = tr.check(cert)
     a_w = chk.alpha_used
     # the certificate is about the linear plant (1): a nonlinear model's run is not covered
@@ -440,7 +353,7 @@ def _speed_check(
     sharp_bound, sharp_state = math.nan, math.nan
     sharp_bad = False
     if a_w is not None:
-        sharp_cert = _certificate_at(s, k, design, float(a_w))
+        sharp_cert = s.certificate_at(k, float(a_w))
         sharp = tr.check(sharp_cert, transient=chk.transient)
         sharp_ratio_e, sharp_ratio_x = sharp.error_ratio, sharp.state_envelope_ratio
         sharp_bound, sharp_state = sharp_cert.error_bound, sharp_cert.state_bound
@@ -485,14 +398,14 @@ def _speed_check(
 
 
 def _envelopes(
-    s: Schedule, k: int, design: Design, tr: Trajectory, alpha: float, alpha_w: float | None
+    s: Schedule, k: int, tr: Trajectory, alpha: float, alpha_w: float | None
 ) -> tuple[Array, Array | None]:
     """The envelopes of eq. (8) at the report's alpha and at the disturbance's own alpha."""
     e0 = float(np.linalg.norm(tr.e[0]))
-    env = _certificate_at(s, k, design, alpha).error_envelope(tr.t, e0)
+    env = s.certificate_at(k, alpha).error_envelope(tr.t, e0)
     if alpha_w is None:
         return env, None
-    return env, _certificate_at(s, k, design, alpha_w).error_envelope(tr.t, e0)
+    return env, s.certificate_at(k, alpha_w).error_envelope(tr.t, e0)
 
 
 def _nanmax(values: Sequence[float]) -> float:
@@ -571,7 +484,8 @@ def report(
         raise InputError(f"alpha must be a number; got {alpha!r}") from None
     if not (math.isfinite(alpha) and alpha >= 0):
         raise InputError(f"alpha (the bound on ||dw/dt||) must be finite and >= 0; got {alpha}")
-    tf, h = _check_time(t_final, dt)
+    times = output_grid(t_final, dt, whole_steps=True)
+    tf, h = float(times[-1]), float(times[1] - times[0])
     overrides = dict(parameters or {})
     if isinstance(model, SymbolicPlant):
         plant = model.with_values(**overrides)
@@ -607,21 +521,16 @@ def report(
         progress=lambda fraction, stage: step(0.8 * fraction, stage),
     )
     N = s.grid.size
-    if isinstance(disturbance, str):
-        dists = [parse_disturbance(spec, s.plant_at(float(v))) for v in s.grid]
-    else:
-        dists = [as_disturbance(disturbance, plant.nw)] * N
-    w_arg: Any = spec if isinstance(disturbance, str) else dists[0]
-    qfi = _batch(s, s.grid, w_arg, x0v, tf, h, compensate=True)
-    designs = [s.design_at(float(v)) for v in s.grid]
-    runs = [_trajectory(qfi, k, designs[k], dists[k]) for k in range(N)]
-    linear = qfi.method == "exact"  # the exact path refuses a nonlinear model
-    checks = tuple(
-        _speed_check(s, k, runs[k], designs[k], alpha, dists[k], linear) for k in range(N)
-    )
+    w_arg: Any = spec if isinstance(disturbance, str) else as_disturbance(disturbance, plant.nw)
+    sim = {"x0": x0v, "w": w_arg, "t_final": tf, "dt": h}
+    qfi = simulate_batch(s, v=s.grid, **sim)  # exact discretisation for a linear model
+    dists = qfi.disturbances
+    runs = [qfi.at(k, s) for k in range(N)]
+    linear = plant.is_linear
+    checks = tuple(_speed_check(s, k, runs[k], alpha, dists[k], linear) for k in range(N))
     three = sorted({0, (N - 1) // 2, N - 1})
-    lqr = _batch(s, s.grid[three], w_arg, x0v, tf, h, compensate=False)
-    pairs = [(runs[k], _trajectory(lqr, j, designs[k], dists[k])) for j, k in enumerate(three)]
+    lqr = simulate_batch(s, v=s.grid[three], **sim, compensate=False)
+    pairs = [(runs[k], lqr.at(j, s)) for j, k in enumerate(three)]
     step(0.9, "simulated")
     certified = s.certified
     contradicted = [c for c in checks if c.contradicts]
@@ -686,7 +595,7 @@ def report(
             runs=[
                 (
                     runs[k],
-                    *_envelopes(s, k, designs[k], runs[k], alpha, checks[k].alpha_disturbance),
+                    *_envelopes(s, k, runs[k], alpha, checks[k].alpha_disturbance),
                     f"{parameter} = {s.grid[k]:g}{unit}",
                 )
                 for k in three

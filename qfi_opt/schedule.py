@@ -42,7 +42,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import lmi
-from .certify import CertificateArrays, DecayBounds, certify_arrays, lyapunov_many, verify_decay
+from .certify import (
+    Certificate,
+    CertificateArrays,
+    DecayBounds,
+    certify_arrays,
+    lyapunov_many,
+    verify_decay,
+)
 from .design import Design, check_weight, lqr_many
 from .errors import AssumptionError, InputError
 from .interval import IntervalFunction, to_enclosure
@@ -265,6 +272,37 @@ class Schedule:
             matching_residual=residual,
             matched=residual <= MATCH_RTOL,
             assumptions=(),
+        )
+
+    def certificate_at(self, k: int, alpha: float) -> Certificate:
+        """The pointwise certificate at grid point k as a Certificate for ``alpha``.
+
+        The schedule's own (M, beta) and bounds per unit alpha (no new proof): the Theorem 1 and
+        state bounds scale linearly in alpha.
+        """
+        pts = self.points
+        ell_gain = float(pts.ellipsoid.gain[k])
+        finite_ell = math.isfinite(ell_gain)
+        bounds = {"cascade": float(pts.cascade_gain[k]) * alpha, "ellipsoid": ell_gain * alpha}
+        if math.isfinite(float(pts.state_l1_gain[k])):
+            bounds["l1"] = float(pts.state_l1_gain[k]) * alpha
+        l1_error = float(pts.error_l1_gain[k])
+        return Certificate(
+            design=self.design_at(float(self.grid[k])),
+            alpha=alpha,
+            M=float(pts.observer.M[k]),
+            beta=float(pts.observer.beta[k]),
+            error_bound=float(pts.error_gain[k]) * alpha,
+            state_bound=min(bounds.values()),
+            state_bounds=bounds,
+            observer=pts.observer.at(k),
+            closed_loop=pts.closed_loop.at(k),
+            ellipsoid_Q=pts.ellipsoid.Q[k] if finite_ell else None,
+            ellipsoid_rate=float(pts.ellipsoid.rate[k]) if finite_ell else None,
+            w_max=None,
+            BKw_norm=float(pts.BKw_norm[k]),
+            error_bound_l1=l1_error * alpha if math.isfinite(l1_error) else None,
+            verified=bool(pts.verified[k]),
         )
 
     def table(self) -> list[dict[str, Any]]:

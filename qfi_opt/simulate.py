@@ -21,7 +21,7 @@ from .disturbances import AnyDisturbance, as_disturbance
 from .errors import InputError, SolverError
 from .plant import as_matrix
 
-__all__ = ["EnvelopeCheck", "Trajectory", "simulate"]
+__all__ = ["EnvelopeCheck", "Trajectory", "output_grid", "simulate"]
 
 Array = NDArray[np.float64]
 
@@ -169,6 +169,32 @@ def _closed_loop_rhs(
     return z, t, ca.vertcat(xdot, pdot), ca.vertcat(u, w_hat, w)
 
 
+def output_grid(t_final: float, dt: float, *, whole_steps: bool = False) -> Array:
+    """The output times 0, dt, 2 dt, ..., t_final, checked (InputError before any work).
+
+    The last interval is shorter when dt does not divide t_final, unless ``whole_steps``, which
+    refuses such a pair (the exact discretisation steps with one dt).
+    """
+    try:
+        tf, h = float(t_final), float(dt)
+    except (TypeError, ValueError):
+        raise InputError("t_final and dt must be numbers") from None
+    if not (math.isfinite(tf) and tf > 0):
+        raise InputError(f"t_final must be a positive number of seconds; got {t_final}")
+    if not (math.isfinite(h) and 0 < h <= tf):
+        raise InputError(f"dt must be positive and at most t_final; got {dt}")
+    steps = math.floor(tf / h * (1.0 + 1e-12))  # whole output intervals of length dt
+    if steps > 10_000_000:
+        raise InputError(f"t_final / dt = {steps} output samples is too many; use a larger dt")
+    grid = np.linspace(0.0, steps * h, steps + 1)
+    if tf - grid[-1] > 1e-9 * h:
+        if whole_steps:
+            raise InputError(f"t_final = {tf:g} must be a whole number of steps dt = {h:g}")
+        return np.append(grid, tf)  # a shorter last interval: t_final is on the grid
+    grid[-1] = tf
+    return grid
+
+
 def simulate(
     design: Design,
     *,
@@ -208,23 +234,9 @@ def simulate(
     n, nw = plant.n, plant.nw
     x0v = as_matrix(x0, "x0", (n, 1))[:, 0]
     wh0 = np.zeros(nw) if w_hat0 is None else as_matrix(w_hat0, "w_hat0", (nw, 1))[:, 0]
-    try:
-        t_final, dt = float(t_final), float(dt)
-    except (TypeError, ValueError):
-        raise InputError("t_final and dt must be numbers") from None
-    if not (math.isfinite(t_final) and t_final > 0):
-        raise InputError(f"t_final must be a positive number of seconds; got {t_final}")
-    if not (math.isfinite(dt) and 0 < dt <= t_final):
-        raise InputError(f"dt must be positive and at most t_final; got {dt}")
-    steps = math.floor(t_final / dt * (1.0 + 1e-12))  # whole output intervals of length dt
-    if steps > 10_000_000:
-        raise InputError(f"t_final / dt = {steps} output samples is too many; use a larger dt")
+    tgrid = output_grid(t_final, dt)
+    dt = float(tgrid[1] - tgrid[0])
     dist = as_disturbance(w, nw)
-    tgrid = np.linspace(0.0, steps * dt, steps + 1)
-    if t_final - tgrid[-1] > 1e-9 * dt:
-        tgrid = np.append(tgrid, t_final)  # a shorter last interval: t_final is on the grid
-    else:
-        tgrid[-1] = t_final
     z, t, rhs, outs = _closed_loop_rhs(design, dist, compensate)
     if atol is None:
         w_scale = float(np.max(np.abs(np.asarray(dist(tgrid), dtype=np.float64)), initial=0.0))

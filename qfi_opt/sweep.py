@@ -33,7 +33,7 @@ from .disturbances import (
 from .errors import InputError, SolverError
 from .plant import as_matrix
 from .schedule import Schedule
-from .simulate import ATOL, RTOL, simulate
+from .simulate import ATOL, RTOL, Trajectory, output_grid, simulate
 
 __all__ = [
     "BatchTrajectory",
@@ -62,21 +62,25 @@ class BatchTrajectory:
     u: Array
     compensate: bool
     method: str
+    disturbances: tuple[AnyDisturbance, ...] = ()
 
-
-def _grid(t_final: float, dt: float) -> Array:
-    try:
-        t_final, dt = float(t_final), float(dt)
-    except (TypeError, ValueError):
-        raise InputError("t_final and dt must be numbers") from None
-    if not (math.isfinite(t_final) and t_final > 0):
-        raise InputError(f"t_final must be a positive number of seconds; got {t_final}")
-    if not (math.isfinite(dt) and 0 < dt <= t_final):
-        raise InputError(f"dt must be positive and at most t_final; got {dt}")
-    steps = round(t_final / dt)
-    if abs(steps * dt - t_final) > 1e-9 * t_final:
-        raise InputError(f"t_final = {t_final:g} must be a whole number of steps dt = {dt:g}")
-    return np.linspace(0.0, t_final, steps + 1)
+    def at(self, k: int, schedule: Schedule) -> Trajectory:
+        """Trajectory k of the batch (for :meth:`qfi_opt.Trajectory.check` and the figures)."""
+        scale = max(
+            float(np.abs(self.x[k, 0]).max(initial=0.0)), float(np.abs(self.w[k]).max(initial=0.0))
+        )
+        return Trajectory(
+            t=self.t,
+            x=self.x[k],
+            w=self.w[k],
+            w_hat=self.w_hat[k],
+            e=self.e[k],
+            u=self.u[k],
+            compensate=self.compensate,
+            design=schedule.design_at(float(self.v[k])),
+            disturbance=self.disturbances[k],
+            atol=ATOL * (scale if scale > 0 else 1.0),
+        )
 
 
 @dataclass(frozen=True)
@@ -159,15 +163,6 @@ def expm_many(A: Array, order: int = 16) -> Array:
     return E
 
 
-def _is_linear(schedule: Schedule) -> bool:
-    model = schedule.model
-    x, u, w = ca.SX.sym("x", model.n), ca.SX.sym("u", model.m), ca.SX.sym("w", model.nw)
-    p = ca.SX.sym("p", len(model.parameter_info))
-    xuw = ca.vertcat(x, u, w)
-    f = model.f(x, u, w, p)
-    return bool(ca.jacobian(ca.jacobian(f, xuw), xuw).nnz() == 0)
-
-
 def _exact(
     schedule: Schedule,
     v: Array,
@@ -226,7 +221,7 @@ def simulate_batch(
     dt: float,
     w_hat0: ArrayLike | None = None,
     compensate: bool = True,
-    method: Literal["exact", "integrator"] = "exact",
+    method: Literal["auto", "exact", "integrator"] = "auto",
 ) -> BatchTrajectory:
     """Simulate the scheduled law at N constant speeds at once.
 
@@ -241,9 +236,10 @@ def simulate_batch(
         disturbance spec string (e.g. "crosswind:vw=10") built at each speed's plant.
     t_final, dt : float
         Output grid 0, dt, ..., t_final (t_final a whole number of steps).
-    method : {"exact", "integrator"}
+    method : {"auto", "exact", "integrator"}
         "exact": exact discretisation (linear models only), w cubic between samples;
-        "integrator": the CasADi integrator of :func:`qfi_opt.simulate` at every speed.
+        "integrator": the CasADi integrator of :func:`qfi_opt.simulate` at every speed;
+        "auto": "exact" when the model's f is linear in x, u, w, else "integrator".
     """
     if not isinstance(schedule, Schedule):
         raise InputError(f"simulate_batch needs a Schedule; got {type(schedule).__name__}")
@@ -261,12 +257,14 @@ def simulate_batch(
         if w_hat0 is None
         else np.broadcast_to(np.asarray(w_hat0, dtype=np.float64), (vv.size, nw))
     )
-    t = _grid(t_final, dt)
+    t = output_grid(t_final, dt, whole_steps=True)
     dists = _per_speed(w, schedule, vv)
-    if method not in ("exact", "integrator"):
-        raise InputError(f"method must be 'exact' or 'integrator'; got {method!r}")
+    if method not in ("auto", "exact", "integrator"):
+        raise InputError(f"method must be 'auto', 'exact' or 'integrator'; got {method!r}")
+    if method == "auto":
+        method = "exact" if schedule.model.is_linear else "integrator"
     if method == "exact":
-        if not _is_linear(schedule):
+        if not schedule.model.is_linear:
             raise InputError(
                 "method='exact' needs a model whose f is linear in x, u, w; use method='integrator'"
             )
@@ -276,7 +274,7 @@ def simulate_batch(
         x, p = Z[:, :, :n], Z[:, :, n:]
         w_hat = p + x @ L.transpose(0, 2, 1)
         u = x @ K.transpose(0, 2, 1) + (w_hat @ Kw.transpose(0, 2, 1) if compensate else 0.0)
-        return BatchTrajectory(t, vv, x, W, w_hat, w_hat - W, u, compensate, "exact")
+        return BatchTrajectory(t, vv, x, W, w_hat, w_hat - W, u, compensate, "exact", tuple(dists))
     runs = [
         simulate(
             schedule.design_at(float(vk)),
@@ -292,7 +290,9 @@ def simulate_batch(
     stack = {
         name: np.stack([getattr(r, name) for r in runs]) for name in ("x", "w", "w_hat", "e", "u")
     }
-    return BatchTrajectory(t, vv, compensate=compensate, method="integrator", **stack)
+    return BatchTrajectory(
+        t, vv, compensate=compensate, method="integrator", disturbances=tuple(dists), **stack
+    )
 
 
 # --- a time-varying speed -----------------------------------------------------------------------
@@ -451,7 +451,7 @@ def simulate_scheduled(
         raise InputError(f"simulate_scheduled needs a Schedule; got {type(schedule).__name__}")
     model = schedule.model
     n, m, nw = model.n, model.m, model.nw
-    t_grid = _grid(t_final, dt)
+    t_grid = output_grid(t_final, dt, whole_steps=True)
     vfun = speed
     v_samples = np.asarray([float(vfun(tk)) for tk in t_grid])
     lo, hi = float(schedule.grid[0]), float(schedule.grid[-1])

@@ -217,6 +217,14 @@ class SymbolicPlant:
         """Parameter name -> the model's own default value."""
         return {p.name: p.default for p in self.parameter_info}
 
+    @property
+    def is_linear(self) -> bool:
+        """True when f is linear in (x, u, w) (all second derivatives structurally zero)."""
+        x, u, w = ca.SX.sym("x", self.n), ca.SX.sym("u", self.m), ca.SX.sym("w", self.nw)
+        p = ca.SX.sym("p", len(self.parameter_info))
+        xuw = ca.vertcat(x, u, w)
+        return bool(ca.jacobian(ca.jacobian(self.f(x, u, w, p), xuw), xuw).nnz() == 0)
+
     def parameter(self, name: str) -> ParameterInfo:
         for p in self.parameter_info:
             if p.name == name:

@@ -298,7 +298,7 @@ def test_exact_path_against_scipy_reference(sched):
         ({"v": []}, "v must be a 1-D array of speeds"),
         ({"x0": [0.0, 0.0, 0.0]}, r"x0 has shape \(3, 1\); expected \(2, 1\)"),
         ({"x0": np.zeros((3, 2))}, r"x0 must be finite of shape \(2,\) or \(2, 2\)"),
-        ({"method": "euler"}, "method must be 'exact' or 'integrator'"),
+        ({"method": "euler"}, "method must be 'auto', 'exact' or 'integrator'"),
         ({"w": "crosswind:speed=3"}, "does not take speed"),
     ],
 )
@@ -319,8 +319,10 @@ def test_exact_path_refuses_a_nonlinear_model_and_the_integrator_runs_it(cubic):
     assert s.certified, s.why_not()
     args = {"v": [1.5, 2.5], "x0": [0.5], "w": 0.2, "t_final": 2.0, "dt": 0.01}
     with pytest.raises(InputError, match="method='exact' needs a model whose f is linear"):
-        simulate_batch(s, **args)
+        simulate_batch(s, method="exact", **args)
     tr = simulate_batch(s, method="integrator", **args)
+    auto = simulate_batch(s, **args)  # "auto" picks the integrator for a nonlinear f
+    assert auto.method == "integrator" and np.array_equal(auto.x, tr.x)
     for k, v in enumerate(args["v"]):
         ref = simulate(s.design_at(v), x0=[0.5], w=0.2, t_final=2.0, dt=0.01)
         assert _rel(tr.x[k], ref.x) <= BATCH_RTOL
