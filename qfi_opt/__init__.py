@@ -40,7 +40,9 @@ from .errors import ModelError as ModelError
 from .errors import QfiError as QfiError
 from .errors import SolverError as SolverError
 from .plant import LinearPlant as LinearPlant
+from .report import certificate_schema as certificate_schema
 from .report import report as report
+from .report import validate_certificate as validate_certificate
 from .reproduce import reproduce as reproduce
 from .schedule import IntervalCertificate as IntervalCertificate
 from .schedule import Schedule as Schedule

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from collections.abc import Sequence
 from typing import Any, NoReturn
@@ -18,6 +17,7 @@ from . import __version__
 from .certify import Certificate, certify
 from .design import Design, design
 from .errors import QfiError
+from .output import jsonable
 from .symbolic import builtin_models, load_model
 
 EXIT_USAGE = 2
@@ -74,6 +74,31 @@ def _add_model_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_range_args(p: argparse.ArgumentParser) -> None:
+    """MODEL, --set, --speeds, --parameter and --observer of the commands over a speed range."""
+    p.add_argument("model", metavar="MODEL", help="built-in model, model .py file or plant file")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a model parameter (repeatable)",
+    )
+    p.add_argument("--speeds", required=True, metavar="START:STOP:N", help="the grid, e.g. 5:60:56")
+    p.add_argument("--parameter", default="v", help="the scheduling parameter (default v)")
+    p.add_argument(
+        "--observer",
+        choices=("scheduled", "constant"),
+        default="scheduled",
+        help="L scheduled with the speed, or one L for the whole range",
+    )
+
+
+def _add_out_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
+    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+
+
 def _design(args: argparse.Namespace) -> Design:
     plant = load_model(args.model, **_parse_set(args.set)).linearize()
     return design(
@@ -84,18 +109,6 @@ def _design(args: argparse.Namespace) -> Design:
         max_observer_gain=args.max_observer_gain,
         allow_mismatch=args.allow_mismatch,
     )
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return _jsonable(obj.item())
-    return obj
 
 
 def _fmt(M: Any) -> str:
@@ -138,7 +151,7 @@ def _certificate_text(c: Certificate) -> list[str]:
 def _cmd_design(args: argparse.Namespace) -> int:
     d = _design(args)
     if args.json:
-        print(json.dumps(_jsonable(d.summary()), indent=1))
+        print(json.dumps(jsonable(d.summary()), indent=1))
     else:
         print("\n".join(_design_text(d)))
     return 0
@@ -148,7 +161,7 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     d = _design(args)
     c = certify(d, alpha=args.alpha, w_max=args.w_max)
     if args.json:
-        print(json.dumps(_jsonable(c.summary()), indent=1))
+        print(json.dumps(jsonable(c.summary()), indent=1))
     else:
         print("\n".join(_certificate_text(c)))
     return 0 if c.verified else 1
@@ -446,28 +459,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dt", type=float, help="output interval [s] (default t_final / 1000)")
     p.add_argument("--x0", help="initial state, comma-separated (default 0)")
     p.add_argument("--w-max", type=float, help="bound on ||w|| (for a mismatched design's check)")
-    p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
-    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    _add_out_args(p)
     p.set_defaults(func=_cmd_simulate)
     p = sub.add_parser("sweep", help="schedule and certify the law over a range of speeds")
-    p.add_argument("model", metavar="MODEL", help="built-in model, model .py file or plant file")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="override a model parameter (repeatable)",
-    )
-    p.add_argument("--speeds", required=True, metavar="START:STOP:N", help="the grid, e.g. 5:60:56")
-    p.add_argument("--parameter", default="v", help="the scheduling parameter (default v)")
+    _add_range_args(p)
     p.add_argument(
         "--alpha", type=float, help="bound on ||dw/dt|| (default: bounds per unit alpha)"
-    )
-    p.add_argument(
-        "--observer",
-        choices=("scheduled", "constant"),
-        default="scheduled",
-        help="L scheduled with the speed, or one L for the whole range",
     )
     p.add_argument("--depth", type=int, default=8, help="bisections allowed per grid interval")
     p.add_argument(
@@ -475,21 +472,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         help="bound on |dv/dt| for an observer without the rate correction",
     )
-    p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
-    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    _add_out_args(p)
     p.set_defaults(func=_cmd_sweep)
     p = sub.add_parser(
         "report", help="certification report over a speed range: report.html, certificate.json"
     )
-    p.add_argument("model", metavar="MODEL", help="built-in model, model .py file or plant file")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="override a model parameter (repeatable)",
-    )
-    p.add_argument("--speeds", required=True, metavar="START:STOP:N", help="the grid, e.g. 5:60:56")
+    _add_range_args(p)
     p.add_argument("--alpha", type=float, required=True, help="bound on ||dw/dt|| (Assumption 1)")
     p.add_argument(
         "--disturbance",
@@ -498,22 +486,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="disturbance of the simulated check (default crosswind:vw=10,gust=2,t0=1; "
         "the forms of `simulate --disturbance`)",
     )
-    p.add_argument("--parameter", default="v", help="the scheduling parameter (default v)")
-    p.add_argument(
-        "--observer",
-        choices=("scheduled", "constant"),
-        default="scheduled",
-        help="L scheduled with the speed, or one L for the whole range",
-    )
     p.add_argument("--t-final", type=float, default=10.0, help="simulated time [s] (default 10)")
     p.add_argument("--dt", type=float, default=0.01, help="output interval [s] (default 0.01)")
-    p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
-    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    _add_out_args(p)
     p.set_defaults(func=_cmd_report)
     p = sub.add_parser("reproduce", help="reproduce the paper's Figs. 2, 3, 5 and its numbers")
-    p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
     p.add_argument("--dt", type=float, default=0.01, help="output interval of the simulations [s]")
-    p.add_argument("--force", action="store_true", help="replace an existing output folder")
+    _add_out_args(p)
     p.set_defaults(func=_cmd_reproduce)
     return parser
 
