@@ -601,6 +601,9 @@ def _closed_loop_enclosure(p: _Pieces, rate: float) -> Enclosure:
 #: Rounds of refinement of the time-varying certificate: pieces where the common P fails are
 #: bisected (tighter enclosures) and their centres added to the LMI's vertices.
 TV_ROUNDS = 4
+#: Pieces whose centres are the common-Lyapunov LMI's first vertices (more are added where the
+#: candidate fails).
+TV_VERTICES = 12
 
 
 def _vertices(Z: Enclosure, idx: NDArray[np.intp], n: int, nw: int, rate: float) -> list[Array]:
@@ -650,7 +653,7 @@ def _time_varying(
     Z = _closed_loop_enclosure(pieces, rate)
     K = Z.mid.shape[0]
     mats = _vertices(
-        Z, np.unique(np.linspace(0, K - 1, min(K, 24)).round().astype(int)), n, nw, rate
+        Z, np.unique(np.linspace(0, K - 1, min(K, TV_VERTICES)).round().astype(int)), n, nw, rate
     )
     absc = max(float(np.linalg.eigvals(M).real.max()) for M in mats)
     if not absc < 0:
@@ -787,7 +790,16 @@ def _observer_gains(
         for k, st in enumerate(status):
             lmi.raise_for_status(st, f"observer-gain LMI at grid point {k} (decay {sigma[k]:.4g})")
         return L
-    L = lmi.common_observer_gain(Bw, float(np.min(sigma)))
+    # one L for all grid points: the LMI at a subsample of them, then every grid point checked
+    # (-L Bw at the decay rate asked); points that miss it join the LMI
+    rate = float(np.min(sigma))
+    use = np.unique(np.linspace(0, N - 1, min(N, 40)).round().astype(int))
+    for _ in range(4):
+        L = lmi.common_observer_gain(Bw[use], rate)
+        slow = -np.linalg.eigvals(-L @ Bw).real.max(axis=1) < rate * (1 - 1e-6)
+        if not slow.any():
+            break
+        use = np.union1d(use, np.flatnonzero(slow))
     return np.broadcast_to(L, (N, nw, n)).copy()
 
 
