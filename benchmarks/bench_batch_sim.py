@@ -29,8 +29,10 @@ of the estimation error e relative to max |e|) for qfi_opt exact, qfi_opt method
 and python-control. A second case with x0 = 0 (x driven by w alone) is included because with
 x0 = [0.01, 0] the response to the (small) wind is invisible next to the initial transient.
 
-Then the stages of simulate_batch (wrapped internals; an instrumented pass, not part of the
-timings), a cProfile, the time per speed over N, and the peak memory for N = 10^4 and 10^5: a
+Then the stages of simulate_batch (an instrumented pass, not part of the timings: wrappers
+around ``sweep._per_speed``, ``_samples``, ``_exact``, ``expm_many``, ``Schedule.gains_at``,
+``Schedule.plant_at`` and the ``SymbolicPlant.is_linear`` property; a target this version of
+qfi_opt lacks is skipped and reported), a cProfile, the time per speed over N, and the peak memory for N = 10^4 and 10^5: a
 fresh subprocess per N, VmHWM of /proc/self/status reset just before the call (``ru_maxrss`` is
 not used: a spawned child inherits its parent's high-water mark on Linux).
 """
@@ -66,7 +68,6 @@ from typing import Any
 import control
 import numpy as np
 import scipy.integrate
-import scipy.linalg
 
 import qfi_opt
 from qfi_opt.disturbances import parse_disturbance
@@ -217,42 +218,77 @@ def rel_err(a: np.ndarray, ref: np.ndarray) -> float:
 
 # --- instrumentation ------------------------------------------------------------------------------
 
+_MISSING = object()
+
+# (owner, attribute, key): the internals of simulate_batch that are timed. A target this version
+# of qfi_opt does not have is skipped (and reported).
+STAGE_TARGETS: tuple[tuple[Any, str, str], ...] = (
+    (sweep_mod, "_per_speed", "_per_speed"),
+    (sweep_mod, "_samples", "_samples"),
+    (sweep_mod, "_exact", "_exact"),
+    (sweep_mod, "expm_many", "expm_many"),
+    (qfi_opt.Schedule, "gains_at", "Schedule.gains_at"),
+    (qfi_opt.Schedule, "plant_at", "Schedule.plant_at"),
+    (qfi_opt.SymbolicPlant, "is_linear", "SymbolicPlant.is_linear"),
+)
+
 
 class Stages:
+    """Time of each wrapped internal: in total, and by the wrapped function it was called from."""
+
     def __init__(self) -> None:
         self.acc: dict[str, float] = defaultdict(float)
         self.calls: dict[str, int] = defaultdict(int)
+        self.nested: dict[tuple[str | None, str], float] = defaultdict(float)
+        self.present: set[str] = set()
+        self.skipped: list[str] = []
+        self._stack: list[str] = []
+
+    def top(self, key: str) -> float:
+        """Time of ``key`` not inside another wrapped function."""
+        return self.nested[(None, key)]
+
+    def inside(self, parent: str, key: str) -> float:
+        return self.nested[(parent, key)]
+
+    def _wrap(self, fn: Any, key: str) -> Any:
+        def wrapper(*a: Any, **kw: Any) -> Any:
+            parent = self._stack[-1] if self._stack else None
+            self._stack.append(key)
+            t = time.perf_counter()
+            try:
+                return fn(*a, **kw)
+            finally:
+                dt = time.perf_counter() - t
+                self._stack.pop()
+                self.acc[key] += dt
+                self.calls[key] += 1
+                self.nested[(parent, key)] += dt
+
+        return wrapper
 
     @contextmanager
     def installed(self) -> Iterator[None]:
-        schedule_cls = qfi_opt.Schedule
-        targets: list[tuple[Any, str, str]] = [
-            (sweep_mod, "_per_speed", "_per_speed (plant_at + parse_disturbance per speed)"),
-            (sweep_mod, "_samples", "_samples (w, dw/dt by CasADi, per speed)"),
-            (sweep_mod, "_exact", "_exact"),
-            (sweep_mod, "_is_linear", "_is_linear"),
-            (scipy.linalg, "expm", "scipy.linalg.expm (batched)"),
-            (schedule_cls, "gains_at", "Schedule.gains_at"),
-            (schedule_cls, "plant_at", "Schedule.plant_at"),
-        ]
-        saved = [(obj, name, obj.__dict__[name]) for obj, name, _ in targets]
-        for obj, name, label in targets:
-            orig = getattr(obj, name)
-
-            def wrapper(*a: Any, _orig: Any = orig, _label: str = label, **kw: Any) -> Any:
-                t = time.perf_counter()
-                try:
-                    return _orig(*a, **kw)
-                finally:
-                    self.acc[_label] += time.perf_counter() - t
-                    self.calls[_label] += 1
-
-            setattr(obj, name, wrapper)
+        saved: list[tuple[Any, str, Any]] = []
+        for owner, name, key in STAGE_TARGETS:
+            if not hasattr(owner, name):
+                self.skipped.append(f"{owner.__name__}.{name}")
+                continue
+            own = vars(owner).get(name, _MISSING)
+            saved.append((owner, name, own))
+            if isinstance(own, property) and own.fget is not None:
+                setattr(owner, name, property(self._wrap(own.fget, key)))
+            else:
+                setattr(owner, name, self._wrap(getattr(owner, name), key))
+            self.present.add(key)
         try:
             yield
         finally:
-            for obj, name, orig in saved:
-                setattr(obj, name, orig)
+            for owner, name, own in reversed(saved):
+                if own is _MISSING:
+                    delattr(owner, name)
+                else:
+                    setattr(owner, name, own)
 
 
 def print_stages(s: Any, v: np.ndarray, runs: int) -> None:
@@ -266,41 +302,59 @@ def print_stages(s: Any, v: np.ndarray, runs: int) -> None:
         results.append((total, st))
     results.sort(key=lambda r: r[0])
     total, st = results[len(results) // 2]
-    a, c = st.acc, st.calls
+    c = st.calls
     print()
     print(
         f"Stages of simulate_batch at N = {v.size} (instrumented, {runs} runs, the run with the "
         "median total; not part of the timings). ms and share:"
     )
+    if st.skipped:
+        print("  SKIPPED (not in this qfi_opt, so not timed; rows built on them omitted):")
+        print("    " + ", ".join(st.skipped))
 
     def row(label: str, sec: float, indent: int = 0, calls: int | None = None) -> None:
         cc = f"{calls:>6}" if calls is not None else " " * 6
         print(f"{'  ' * indent + label:<56} {cc} {1e3 * sec:9.2f} {100 * sec / total:6.1f}%")
 
+    def have(*keys: str) -> bool:
+        return all(k in st.present for k in keys)
+
     print(f"{'stage':<56} {'calls':>6} {'ms':>9} {'share':>7}")
     print("-" * 80)
-    ps = a["_per_speed (plant_at + parse_disturbance per speed)"]
-    pa = a["Schedule.plant_at"]
-    row("_per_speed (plant_at + parse_disturbance per speed)", ps)
-    row("Schedule.plant_at (model.linearize per speed)", pa, 1, c["Schedule.plant_at"])
-    row("parse_disturbance etc.", ps - pa, 1)
-    sa = a["_samples (w, dw/dt by CasADi, per speed)"]
-    row("_samples (w, dw/dt by one CasADi map; keys, stack)", sa)
-    ex, em = a["_exact"], a["scipy.linalg.expm (batched)"]
-    row("_exact", ex)
-    row("scipy.linalg.expm (augmented generator, all speeds)", em, 1)
-    row("rest: Hermite coefficients, U einsum, 1000-step loop", ex - em, 1)
-    il = a["_is_linear"]
-    row("_is_linear (CasADi Jacobian check)", il)
-    rest = total - ps - sa - ex - il
-    row("rest: range check, outputs w_hat, u, e (einsums)", rest)
+    accounted = 0.0
+    if have("_per_speed"):
+        ps = st.top("_per_speed")
+        accounted += ps
+        row("_per_speed (parse_disturbance per speed)", ps)
+        if have("Schedule.plant_at"):
+            pa = st.inside("_per_speed", "Schedule.plant_at")
+            row("Schedule.plant_at (model.linearize per speed)", pa, 1, c["Schedule.plant_at"])
+            row("parse_disturbance etc.", ps - pa, 1)
+    if have("_samples"):
+        sa = st.top("_samples")
+        accounted += sa
+        row("_samples (w, dw/dt by one CasADi map; keys, stack)", sa)
+    if have("_exact"):
+        ex = st.top("_exact")
+        accounted += ex
+        row("_exact", ex)
+        if have("expm_many"):
+            em = st.inside("_exact", "expm_many")
+            row("expm_many (augmented generator, all speeds)", em, 1, c["expm_many"])
+            row("rest: Hermite coefficients, U, 1000-step loop", ex - em, 1)
+    if have("SymbolicPlant.is_linear"):
+        il = st.top("SymbolicPlant.is_linear")
+        accounted += il
+        row("SymbolicPlant.is_linear (CasADi Jacobian check)", il, 0, c["SymbolicPlant.is_linear"])
+    row("rest: range check, outputs w_hat, u, e", total - accounted)
     row("total", total)
-    row(
-        "(Schedule.gains_at, all calls, inside the rows above)",
-        a["Schedule.gains_at"],
-        0,
-        c["Schedule.gains_at"],
-    )
+    if have("Schedule.gains_at"):
+        row(
+            "(Schedule.gains_at, all calls, inside the rows above)",
+            st.acc["Schedule.gains_at"],
+            0,
+            c["Schedule.gains_at"],
+        )
 
 
 def print_profile(s: Any, v: np.ndarray, top: int) -> None:

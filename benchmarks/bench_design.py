@@ -16,9 +16,12 @@ Each is called once untimed (warm-up), then timed with ``time.perf_counter`` ove
 median is reported. The plants: the paper's scalar example 5.1, the four-wheel-steering model at
 a set of speeds, and seeded random matched plants (A random, B random n x 2, Bw = B T).
 
-A second, instrumented pass (not part of the timings) wraps ``qfi_opt.lmi.solve`` and the phases
-of ``certify`` to count SDP solves and show where the time of a certificate goes; cProfiles
-of ``certify`` on two plants (4WS near 30 m/s, the first random n = 6 plant) follow.
+A second, instrumented pass (not part of the timings) wraps ``qfi_opt.sdp.run_clarabel`` (the
+single seam to the solver: every LMI is one Clarabel call there) and the phases of ``certify``
+(``certify.decay_bounds`` for -L Bw and for A + B K, ``certify.ellipsoid_bounds``) to count SDP
+solves and show where the time of a certificate goes; a target this version of qfi_opt lacks is
+skipped and reported. cProfiles of ``certify`` on two plants (4WS near 30 m/s, the first random
+n = 6 plant) follow.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import argparse
 import cProfile
 import importlib
 import importlib.metadata
+import inspect
 import io
 import math
 import platform
@@ -57,6 +61,8 @@ import qfi_opt
 design_mod: Any = importlib.import_module("qfi_opt.design")
 certify_mod: Any = importlib.import_module("qfi_opt.certify")
 lmi_mod: Any = importlib.import_module("qfi_opt.lmi")
+sdp_mod: Any = importlib.import_module("qfi_opt.sdp")
+verify_mod: Any = importlib.import_module("qfi_opt.verify")
 
 ALPHA = 0.1  # bound on ||dw/dt|| for certify
 SEED = 20240611
@@ -117,30 +123,61 @@ def median_time(fn: Callable[[], object], repeats: int) -> float:
 @dataclass
 class SolveRecord:
     phase: str
-    kind: str
-    wall: float  # time inside qfi_opt.lmi.solve (cvxpy + Clarabel)
+    kind: str  # the conic problem's size: rows x columns of A
+    wall: float  # time inside qfi_opt.sdp.run_clarabel (Clarabel's setup + solve)
     clarabel: float  # Clarabel's own reported solve time
-    first: bool  # first solve of this cvxpy Problem object (includes the cvxpy compile)
-    repeat: bool  # same Problem object, parameter value within 1e-12 (relative) of an earlier one
-    ok: bool
+    first: bool  # the run's first solve of a problem of this size and sparsity
+    repeat: bool  # same size and sparsity, data (q, A, b) within 1e-12 (relative) of an earlier one
+    ok: bool  # Clarabel's status is "Solved"
+
+
+# (module, attribute, phase): certify's phases. A tuple of phases alternates within one certify
+# call: certify_arrays calls decay_bounds for -L Bw first, then for A + B K.
+PHASE_WRAPS: tuple[tuple[Any, str, str | tuple[str, ...]], ...] = (
+    (certify_mod, "decay_bounds", ("decay -L Bw", "decay A+BK")),
+    (certify_mod, "ellipsoid_bounds", "ellipsoid search"),
+)
+ALL_PHASES = ("decay -L Bw", "decay A+BK", "ellipsoid search")
 
 
 class Instrument:
-    """Wraps qfi_opt.lmi.solve and certify's phases; records solves and phase times."""
+    """Wraps qfi_opt.sdp.run_clarabel and certify's phases; records solves and phase times.
+
+    A target that this version of qfi_opt does not have is skipped (listed in ``skipped``).
+    """
 
     def __init__(self) -> None:
         self.phase = "design"
         self.solves: list[SolveRecord] = []
         self.phase_time: dict[str, float] = defaultdict(float)
-        self._seen: dict[int, list[tuple[float, ...]]] = {}
-        self._decay_calls = 0
+        self._seen: dict[tuple[Any, ...], list[np.ndarray]] = {}
+        self._calls: dict[str, int] = defaultdict(int)
+        self.skipped: list[str] = [
+            f"{mod.__name__}.{name}" for mod, name, _ in PHASE_WRAPS if not hasattr(mod, name)
+        ]
+        if not hasattr(sdp_mod, "run_clarabel"):
+            self.skipped.append("qfi_opt.sdp.run_clarabel")
+        self.phases = tuple(
+            p
+            for p in ALL_PHASES
+            if any(
+                hasattr(mod, name) and p in ((ph,) if isinstance(ph, str) else ph)
+                for mod, name, ph in PHASE_WRAPS
+            )
+        )
+        self.counts_solves = hasattr(sdp_mod, "run_clarabel")
 
     def reset(self) -> None:
         self.solves.clear()
         self.phase_time.clear()
         self._seen.clear()
-        self._decay_calls = 0
+        self._calls.clear()
         self.phase = "design"
+
+    def begin_certify(self) -> None:
+        """Start of a certify call: the alternating phases start again at their first label."""
+        self._calls.clear()
+        self.phase = "certify (other)"
 
     @contextmanager
     def timed(self, phase: str) -> Iterator[None]:
@@ -152,64 +189,58 @@ class Instrument:
             self.phase_time[phase] += time.perf_counter() - t0
             self.phase = prev
 
+    def _record(self, q: Any, A: Any, b: Any, sol: Any, wall: float) -> None:
+        A = A.tocsc()
+        key = (A.shape, A.indptr.tobytes(), A.indices.tobytes())
+        data = np.concatenate([np.ravel(q), A.data, np.ravel(b)]).astype(np.float64)
+        seen = self._seen.setdefault(key, [])
+        first = not seen
+        repeat = any(np.allclose(data, d, rtol=1e-12, atol=0.0) for d in seen)
+        seen.append(data)
+        clar = float(getattr(sol, "solve_time", 0.0) or 0.0)
+        ok = str(getattr(sol, "status", "")) == "Solved"
+        kind = f"{A.shape[0]}x{A.shape[1]}"
+        self.solves.append(SolveRecord(self.phase, kind, wall, clar, first, repeat, ok))
+
     @contextmanager
     def installed(self) -> Iterator[None]:
-        orig_solve = lmi_mod.solve
-        orig_decay = certify_mod.decay_bound
-        orig_ell = certify_mod._ellipsoid_bound
-        orig_enc = certify_mod._loop_enclosures
         inst = self
+        saved: list[tuple[Any, str, Any]] = []
 
-        def solve(problem: Any, what: str) -> Any:
-            key = id(problem)
-            pvals = tuple(float(p.value) for p in problem.parameters())
-            seen = inst._seen.setdefault(key, [])
-            first = not seen
-            repeat = any(np.allclose(pvals, q, rtol=1e-12, atol=0.0) for q in seen)
-            seen.append(pvals)
-            kind = what.split(" (")[0]
-            t0 = time.perf_counter()
-            ok = True
-            try:
-                return orig_solve(problem, what)
-            except qfi_opt.QfiError:
-                ok = False
-                raise
-            finally:
-                wall = time.perf_counter() - t0
-                st = problem.solver_stats
-                clar = float(getattr(st, "solve_time", 0.0) or 0.0) if st is not None else 0.0
-                inst.solves.append(SolveRecord(inst.phase, kind, wall, clar, first, repeat, ok))
+        def phase_wrapper(orig: Any, name: str, phase: str | tuple[str, ...]) -> Any:
+            def wrapper(*a: Any, **kw: Any) -> Any:
+                if isinstance(phase, str):
+                    label = phase
+                else:
+                    label = phase[inst._calls[name] % len(phase)]
+                    inst._calls[name] += 1
+                with inst.timed(label):
+                    return orig(*a, **kw)
 
-        def decay_bound(F: Any, **kw: Any) -> Any:
-            # certify calls decay_bound for -L Bw first, then for A + B K
-            phase = "decay -L Bw" if inst._decay_calls % 2 == 0 else "decay A+BK"
-            inst._decay_calls += 1
-            with inst.timed(phase):
-                return orig_decay(F, **kw)
+            return wrapper
 
-        def ellipsoid(*a: Any, **kw: Any) -> Any:
-            with inst.timed("ellipsoid search"):
-                return orig_ell(*a, **kw)
+        for mod, name, phase in PHASE_WRAPS:
+            if hasattr(mod, name):
+                orig = getattr(mod, name)
+                saved.append((mod, name, orig))
+                setattr(mod, name, phase_wrapper(orig, name, phase))
 
-        def enclosures(*a: Any, **kw: Any) -> Any:
-            with inst.timed("enclosures"):
-                return orig_enc(*a, **kw)
+        if self.counts_solves:
+            orig_run = sdp_mod.run_clarabel
+            saved.append((sdp_mod, "run_clarabel", orig_run))
 
-        lmi_mod.solve = solve
-        certify_mod.decay_bound = decay_bound
-        certify_mod._ellipsoid_bound = ellipsoid
-        certify_mod._loop_enclosures = enclosures
+            def run_clarabel(q: Any, A: Any, b: Any, cones: Any) -> Any:
+                t0 = time.perf_counter()
+                sol = orig_run(q, A, b, cones)
+                inst._record(q, A, b, sol, time.perf_counter() - t0)
+                return sol
+
+            sdp_mod.run_clarabel = run_clarabel
         try:
             yield
         finally:
-            lmi_mod.solve = orig_solve
-            certify_mod.decay_bound = orig_decay
-            certify_mod._ellipsoid_bound = orig_ell
-            certify_mod._loop_enclosures = orig_enc
-
-
-PHASES = ("enclosures", "decay -L Bw", "decay A+BK", "ellipsoid search")
+            for mod, name, orig in reversed(saved):
+                setattr(mod, name, orig)
 
 
 @dataclass
@@ -228,11 +259,11 @@ def profile_case(case: Case, inst: Instrument) -> Profiled:
         t0 = time.perf_counter()
         d = qfi_opt.design(case.plant, **case.design_kwargs)
         t1 = time.perf_counter()
-        inst.phase = "certify (other)"
+        inst.begin_certify()
         c = qfi_opt.certify(d, alpha=ALPHA)
         t2 = time.perf_counter()
     phases = dict(inst.phase_time)
-    phases["certify (other)"] = (t2 - t1) - sum(phases.get(p, 0.0) for p in PHASES)
+    phases["certify (other)"] = (t2 - t1) - sum(phases.get(p, 0.0) for p in inst.phases)
     return Profiled(
         t1 - t0, t2 - t1, phases, list(inst.solves), c.observer.method, c.closed_loop.method
     )
@@ -262,21 +293,36 @@ def print_machine() -> None:
     print(f"control.lqr backend: {lqr_backend}")
 
 
-# (file suffix, function name) -> label; cumulative times, nested (not additive)
-PROFILE_ROWS = (
-    ("qfi_opt/certify.py", "certify", "certify (total)"),
-    ("qfi_opt/lmi.py", "solve@module", "  qfi_opt.lmi.solve (all SDP solves)"),
-    ("cvxpy/problems/problem.py", "get_problem_data", "    cvxpy get_problem_data"),
-    ("cvxpy/reductions/chain.py", "apply", "      reduction chain (compile, 1st solve)"),
-    ("cone_matrix_stuffing.py", "apply_parameters", "      apply_parameters (every solve)"),
-    ("clarabel_conif.py", "solve_via_data", "    cvxpy -> Clarabel call"),
-    ("~", "<method 'solve' of 'builtins.DefaultSolver' objects>", "      Clarabel's own solve"),
-    ("cvxpy/problems/problem.py", "unpack_results", "    cvxpy unpack_results (incl. duals)"),
-    ("qfi_opt/lmi.py", "__post_init__", "  building the cvxpy problems"),
-    ("qfi_opt/certify.py", "_verify_decay", "  _verify_decay (decay candidates)"),
-    ("qfi_opt/verify.py", "min_eig_lower", "  verify.min_eig_lower (all calls)"),
-    ("qfi_opt/verify.py", "is_positive_definite", "  verify.is_positive_definite"),
+# (module, attribute path, label) -> a row; cumulative times, nested (not additive). A function
+# is found in the profile by its code object (file, first line, name); one this version of
+# qfi_opt does not have is listed as skipped. Module None: a builtin, matched by its name.
+PROFILE_ROWS: tuple[tuple[Any, str, str], ...] = (
+    (certify_mod, "certify", "certify (total)"),
+    (certify_mod, "certify_arrays", "  certify_arrays"),
+    (certify_mod, "decay_bounds", "    decay_bounds (-L Bw, A+BK)"),
+    (certify_mod, "verify_decay", "      verify_decay (decay candidates)"),
+    (lmi_mod, "decay_lmi", "      lmi.decay_lmi (decay-rate LMIs)"),
+    (certify_mod, "ellipsoid_bounds", "    ellipsoid_bounds"),
+    (certify_mod, "ellipsoid_Q", "      ellipsoid_Q (Lyapunov eq. per rate)"),
+    (sdp_mod, "BatchSDP.solve", "  sdp.BatchSDP.solve (all SDP solves)"),
+    (sdp_mod, "run_clarabel", "    sdp.run_clarabel"),
+    (None, "<method 'solve' of 'builtins.DefaultSolver' objects>", "      Clarabel's own solve"),
+    (verify_mod, "min_eig_lower", "  verify.min_eig_lower (all calls)"),
+    (verify_mod, "is_positive_definite", "  verify.is_positive_definite"),
 )
+
+
+def _profile_key(mod: Any, path: str) -> tuple[str, int, str] | None:
+    """The pstats key (file, line, name) of ``mod.path``; None when it does not exist."""
+    obj = mod
+    for part in path.split("."):
+        obj = getattr(obj, part, None)
+        if obj is None:
+            return None
+    code = getattr(inspect.unwrap(obj), "__code__", None)
+    if code is None:
+        return None
+    return (code.co_filename, code.co_firstlineno, code.co_name)
 
 
 def print_profile(case: Case, reps: int) -> None:
@@ -289,28 +335,33 @@ def print_profile(case: Case, reps: int) -> None:
         qfi_opt.certify(d, alpha=ALPHA)
     pr.disable()
     raw: dict[Any, Any] = pstats.Stats(pr).stats  # type: ignore[attr-defined]
-    solve_line = lmi_mod.solve.__code__.co_firstlineno
-    total = 0.0
-    found: dict[str, tuple[int, float]] = {}
-    for (fname, line, func), (_cc, nc, _tt, ct, _callers) in raw.items():
-        for suffix, name, label in PROFILE_ROWS:
-            if name == "solve@module":
-                hit = fname.endswith(suffix) and func == "solve" and line == solve_line
-            else:
-                hit = fname.endswith(suffix) and func == name
-            if hit:
-                n0, c0 = found.get(label, (0, 0.0))
-                found[label] = (n0 + nc, c0 + ct)
-        if fname.endswith("qfi_opt/certify.py") and func == "certify":
-            total = ct
+    keys = {
+        label: (_profile_key(mod, path) if mod is not None else path)
+        for mod, path, label in PROFILE_ROWS
+    }
+    total_key = keys[PROFILE_ROWS[0][2]]
+    total = raw[total_key][3] if total_key in raw else 0.0
     print()
     print(f"cProfile of {reps} x certify({case.name}) (profiler overhead inflates the times;")
     print("compare the shares). Cumulative, nested, not additive; per certify call:")
     print(f"{'':<42} {'calls':>7} {'ms':>8} {'share':>6}")
-    for _suffix, _name, label in PROFILE_ROWS:
-        nc, ct = found.get(label, (0, 0.0))
+    skipped = []
+    for mod, path, label in PROFILE_ROWS:
+        key = keys[label]
+        if key is None:
+            skipped.append(f"{mod.__name__}.{path}")
+            print(f"{label:<42} {'skipped: not in this qfi_opt':>23}")
+            continue
+        if isinstance(key, str):  # a builtin: every entry of that name
+            hits = [v for (f, _ln, name), v in raw.items() if f == "~" and name == key]
+        else:
+            hits = [raw[key]] if key in raw else []
+        nc = sum(v[1] for v in hits)
+        ct = sum(v[3] for v in hits)
         share = ct / total if total else math.nan
         print(f"{label:<42} {nc / reps:7.1f} {1e3 * ct / reps:8.2f} {100 * share:5.1f}%")
+    if skipped:
+        print("  profile rows skipped (not found): " + ", ".join(skipped))
     buf = io.StringIO()
     pstats.Stats(pr, stream=buf).sort_stats("tottime").print_stats(8)
     lines = buf.getvalue().splitlines()
@@ -424,7 +475,13 @@ def main(argv: list[str] | None = None) -> int:
         f"Where the time goes: instrumented design + certify, {rep_prof} runs per plant (the run "
         f"with the median certify time); mean over the group's plants, ms."
     )
-    cols = ("design", *PHASES, "certify (other)")
+    wrapped = [f"{m.__name__}.{n}" for m, n, _ in PHASE_WRAPS if hasattr(m, n)]
+    if inst.counts_solves:
+        wrapped.append("qfi_opt.sdp.run_clarabel")
+    print("  wrapped: " + ", ".join(wrapped))
+    if inst.skipped:
+        print("  SKIPPED (not in this qfi_opt, so not timed): " + ", ".join(inst.skipped))
+    cols = ("design", *inst.phases, "certify (other)")
     hdr = f"{'group':<13} " + " ".join(f"{c[:11]:>11}" for c in cols) + f" {'certify':>9}"
     print(hdr)
     print("-" * len(hdr))
@@ -435,11 +492,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{g:<13} " + " ".join(f"{1e3 * v:11.2f}" for v in vals) + f" {1e3 * cert:9.2f}")
 
     print()
-    print("SDP solves per plant (mean) by phase, and the time inside qfi_opt.lmi.solve:")
-    print("  wall = cvxpy + Clarabel; clarabel = Clarabel's reported solve time; first = first")
-    print("  solve of a cvxpy Problem (compiles it); dup = re-solve at a parameter already solved")
-    print("  (equal to 1e-12 relative); other = the phase's time outside lmi.solve (building the")
-    print("  cvxpy problem, verifying each candidate).")
+    if not inst.counts_solves:
+        print("SDP solves: not counted (qfi_opt.sdp.run_clarabel not found).")
+    print("SDP solves per plant (mean) by phase, and the time inside qfi_opt.sdp.run_clarabel:")
+    print("  wall = Clarabel's setup + solve; clarabel = Clarabel's reported solve time; first =")
+    print("  the run's first solve of a conic problem of its size (the cvxpy compile is not in it:")
+    print("  BatchSDP templates are built once per size and cached); dup = re-solve of data (q, A,")
+    print("  b) already solved (equal to 1e-12 relative); failed = status not Solved; other = the")
+    print(
+        "  phase's time outside run_clarabel (stacking the data, unpacking, verifying candidates)."
+    )
     hdr = (
         f"{'group':<13} {'phase':<17} {'solves':>6} {'failed':>6} {'dup':>5} {'wall ms':>8} "
         f"{'clarabel':>8} {'ms/first':>8} {'ms/later':>8} {'other ms':>8}"
@@ -448,7 +510,7 @@ def main(argv: list[str] | None = None) -> int:
     print("-" * len(hdr))
     for g, ps in prof.items():
         nplants = len(ps)
-        for phase in ("design", "decay -L Bw", "decay A+BK", "ellipsoid search"):
+        for phase in ("design", *inst.phases):
             recs = [s for p in ps for s in p.solves if s.phase == phase]
             if phase == "design":
                 total = sum(p.design_s for p in ps)
