@@ -518,6 +518,9 @@ def _expm_step(A: Enclosure, h: Array, order: int = 18) -> tuple[Enclosure, Encl
 
 #: Steps of the L1 bound's enclosure of [0, T] (at least; more when ||A|| T needs them).
 L1_STEPS = 1500
+#: An instance that would need more steps than this (a stiff loop: large ||A|| T) gets no L1
+#: bound (inf) rather than an endless computation.
+L1_MAX_STEPS = 20000
 
 
 def l1_gains(
@@ -533,18 +536,24 @@ def l1_gains(
     hull over [0, h]), so the step contributes at most h times the largest norm in that
     enclosure (an upper Riemann sum). The tail beyond T is at most ||C|| M / |beta|
     ||exp(A T) G|| by the decay certificate ||exp(A s)|| <= M e^{beta s} of A; T is chosen so
-    that M e^{beta T} = 1e-4. inf where the decay certificate is not verified.
+    that M e^{beta T} = 1e-4. inf where the decay certificate is not verified, or where the
+    loop is so stiff that more than L1_MAX_STEPS steps would be needed.
     """
     N, nz, _ = A.mid.shape
     out = np.full(N, np.inf)
     ok = decay.verified & (decay.beta < 0)
     if not ok.any():
         return out
+    with np.errstate(all="ignore"):
+        T_all = np.log(1e4 * decay.M) / np.abs(decay.beta)
+        need = np.ceil(2.0 * _inf_norm_upper(A) * T_all)  # steps that keep ||A h|| <= 1/2
+    ok &= np.isfinite(need) & (need <= L1_MAX_STEPS)
+    if not ok.any():
+        return out
     idx = np.flatnonzero(ok)
     Ak = Enclosure(A.mid[idx], A.rad[idx])
-    M, beta = decay.M[idx], decay.beta[idx]
-    T = np.log(1e4 * M) / np.abs(beta)
-    steps = max(steps, int(np.ceil(2.0 * float(np.max(_inf_norm_upper(Ak) * T)))))  # ||A h|| <= 1/2
+    M, beta, T = decay.M[idx], decay.beta[idx], T_all[idx]
+    steps = max(steps, int(need[idx].max()))
     h = T / steps
     E, hull = _expm_step(Ak, h)
     CG, Gx = exact(C), exact(G)

@@ -5,6 +5,7 @@ Reference values carry their source beside them; tolerances are named constants.
 
 from __future__ import annotations
 
+import os
 import textwrap
 from collections.abc import Callable
 from pathlib import Path
@@ -12,11 +13,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.linalg
-from hypothesis import assume
+from hypothesis import HealthCheck, assume, settings
 from hypothesis import strategies as st
 
 import qfi_opt
 from qfi_opt.plant import check_stabilizable
+
+# Property tests are deterministic by default, so that CI runs the same examples every time;
+# HYPOTHESIS_PROFILE=explore draws new random examples (a local search for counterexamples).
+settings.register_profile("default", derandomize=True, deadline=None, print_blob=True)
+settings.register_profile(
+    "explore",
+    derandomize=False,
+    deadline=None,
+    print_blob=True,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 #: Number of points of the dense time grid on which envelopes are checked.
 ENVELOPE_POINTS = 400

@@ -274,3 +274,18 @@ def test_a_lyapunov_matrix_for_the_wrong_plant_is_rejected():
         check_decay(cand.at(0), F_bad)
     # the true abscissa of F_bad bounds beta from below for any valid certificate
     assert cand.beta[0] >= np.linalg.eigvals(F_bad).real.max() - 1e-12
+
+
+def test_a_stiff_loop_gets_no_l1_bound_instead_of_an_endless_computation():
+    """||A|| T of 1e8 would need ~1e8 enclosure steps: the L1 bound is refused (inf), quickly."""
+    import time
+
+    from qfi_opt.certify import decay_bounds, l1_gains
+    from qfi_opt.verify import exact
+
+    F = np.diag([-1e-3, -1e4])
+    enc = exact(F[None])
+    t0 = time.perf_counter()
+    gain = l1_gains(enc, np.eye(2), np.eye(2), decay_bounds(enc, search="none"))
+    assert gain[0] == math.inf
+    assert time.perf_counter() - t0 < 5.0
