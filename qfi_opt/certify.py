@@ -396,21 +396,22 @@ class Ellipsoids:
     rate: Array
 
 
-def ellipsoid_Q(F: Array, lam: Array, n: int) -> Array:
+def ellipsoid_Q(F: Array, lam: Array, n: int, eps: float = 1e-8) -> Array:
     """The smallest Q of the invariant-ellipsoid LMI of z' = F z + G d at rate lam, G = [0; -I].
 
     Q >> 0 with [[F Q + Q F' + lam Q, G], [G', -lam I]] << 0 makes V = z'Q^-1 z satisfy
     V' <= -lam (V - ||d||^2) (S-procedure), so ||x|| <= sqrt(lambda_max(Q_xx)) ultimately for
     ||d|| <= 1. By the Schur complement the LMI reads (F + lam/2) Q + Q (F + lam/2)' + G G'/lam
     << 0, whose solutions all dominate the Lyapunov equation's solution: solving
-    (F + lam/2) Q + Q (F + lam/2)' = -(G G' + eps I)/lam (eps = 1e-8, for strictness) gives the
-    LMI's optimum at this rate in closed form. Stacks: F (N, nz, nz), lam (N,).
+    (F + lam/2) Q + Q (F + lam/2)' = -(G G' + eps I)/lam (eps > 0 for strictness: 1e-8, or more
+    to leave room for an enclosure's radius) gives the LMI's optimum at this rate in closed form.
+    Stacks: F (N, nz, nz), lam (N,).
     """
     N, nz, _ = F.shape
     nw = nz - n
     G = np.vstack([np.zeros((n, nw)), -np.eye(nw)])
     Ft = F + 0.5 * lam[:, None, None] * np.eye(nz)
-    C = -(G @ G.T + 1e-8 * np.eye(nz))[None] / lam[:, None, None]
+    C = -(G @ G.T + eps * np.eye(nz))[None] / lam[:, None, None]
     eye = np.eye(nz)
     op = (np.einsum("ij,nkl->nikjl", eye, Ft) + np.einsum("nij,kl->nikjl", Ft, eye)).reshape(
         N, nz * nz, nz * nz
@@ -424,6 +425,9 @@ def ellipsoid_Q(F: Array, lam: Array, n: int) -> Array:
     return 0.5 * (Q + Q.transpose(0, 2, 1))
 
 
+#: Strictness margins tried, in turn, when a candidate ellipsoid does not verify (the first is
+#: the search's own; larger ones make room for an enclosure's radius, for a slightly larger Q).
+_ELLIPSOID_EPS = (1e-8, 1e-4, 1e-2, 1e-1, 1.0)
 #: Ellipsoid search: lam = rate * g on this (log-spaced) grid in (0, 2), then golden steps.
 _LAM_GRID = np.log(np.geomspace(0.02, 1.98, 9))
 _LAM_STEPS = 12
@@ -465,16 +469,22 @@ def ellipsoid_bounds(Acl: Enclosure, n: int, *, search: Search = "full") -> Elli
 
     value.size = N  # type: ignore[attr-defined]
     _search(value, _LAM_GRID, _LAM_STEPS, math.log(0.005), math.log(1.999))
-    ok = np.isfinite(lam_best)
-    if ok.any():
-        idx = np.flatnonzero(ok)
-        Q = Q_best[idx]
+    # verify at the best rate; where the enclosure's radius defeats the tight Q, retry with a
+    # Q that leaves more room (a larger eps: a slightly larger ellipsoid)
+    G = np.vstack([np.zeros((n, nw)), -np.eye(nw)])
+    todo = np.isfinite(lam_best)
+    for eps in _ELLIPSOID_EPS:
+        if not todo.any():
+            break
+        idx = np.flatnonzero(todo)
         lam = lam_best[idx]
-        Qe = exact(Q)
         A = Enclosure(Acl.mid[idx], Acl.rad[idx])
+        Q = Q_best[idx] if eps == _ELLIPSOID_EPS[0] else ellipsoid_Q(A.mid, lam, n, eps)
+        if not np.all(np.isfinite(Q)):
+            Q = np.where(np.isfinite(Q), Q, 0.0)
+        Qe = exact(Q)
         AQ = A @ Qe
         top = AQ + AQ.T + Qe.scale(lam)
-        G = np.vstack([np.zeros((n, nw)), -np.eye(nw)])
         K = idx.size
         mid = np.zeros((K, nz + nw, nz + nw))
         rad = np.zeros_like(mid)
@@ -483,7 +493,9 @@ def ellipsoid_bounds(Acl: Enclosure, n: int, *, search: Search = "full") -> Elli
         mid[:, nz:, nz:] = -lam[:, None, None] * np.eye(nw)
         proven = is_positive_definite(Enclosure(-mid, rad)) & (min_eig_lower(Q) > 0)
         bound = np.sqrt(np.maximum(max_eig_upper(Q[:, :n, :n]), 0.0)) * _UP
-        gain[idx] = np.where(proven, bound, np.inf)
+        gain[idx[proven]] = bound[proven]
+        Q_best[idx[proven]] = Q[proven]
+        todo[idx[proven]] = False
     return Ellipsoids(gain, Q_best, np.where(np.isfinite(gain), lam_best, np.nan))
 
 

@@ -47,6 +47,7 @@ from .certify import (
     CertificateArrays,
     DecayBounds,
     certify_arrays,
+    ellipsoid_bounds,
     lyapunov_many,
     verify_decay,
 )
@@ -69,7 +70,8 @@ class IntervalCertificate:
     """What is proven for every frozen v in [lo, hi] with the interpolated gains.
 
     ``error_gain`` = max M / |beta| of -L(v) Bw(v) over the interval's pieces (the Theorem 1 bound
-    per unit alpha); ``state_gain`` the cascade state bound per unit alpha; ``beta``/``beta0`` the
+    per unit alpha); ``state_gain`` the state bound per unit alpha (on each piece the smaller of
+    the cascade and the invariant ellipsoid of (15) verified on the piece's enclosure); ``beta``/``beta0`` the
     worst certified decay rates of -L Bw and A + B K; ``pieces`` how many sub-intervals the proof
     needed. ``matching`` says how B(v) Kw(v) + Bw(v) = 0 is known on the interval: "proven"
     (B(v) has full row rank at every v of it, by an enclosure of B B'), or "sampled" (the residual
@@ -495,10 +497,24 @@ def _certify_intervals(
         )
         nbw = norm2_upper(P.Bw) * (1.0 + MATCH_RTOL)
         ok = obs.verified & cl.verified
+        # the invariant ellipsoid of (15) over each verified piece (usually much tighter than
+        # the cascade); verified against the piece's whole enclosure
+        ell = np.full(ok.size, np.inf)
+        if ok.any():
+            okp = _Pieces(
+                P.seg[ok],
+                P.lo[ok],
+                P.hi[ok],
+                _take(P.AK, ok),
+                _take(P.F, ok),
+                _take(P.Bw, ok),
+                _take(P.dL, ok),
+            )
+            ell[ok] = ellipsoid_bounds(_closed_loop_enclosure(okp, 0.0), s.n, search="coarse").gain
         for k in np.flatnonzero(ok):
             i = int(seg[k])
             eg = float(obs.M[k] / abs(obs.beta[k]))
-            sg = float(cl.M[k] * nbw[k] / abs(cl.beta[k])) * eg
+            sg = min(float(cl.M[k] * nbw[k] / abs(cl.beta[k])) * eg, float(ell[k]))
             results[i].append((float(obs.beta[k]), float(cl.beta[k]), eg, sg))
             n_pieces[i] += 1
         done.append(

@@ -409,8 +409,8 @@ def test_shrunk_ellipsoid_is_rejected(monkeypatch, scalar_design, factor):
     # a Q smaller than the LMI's would give a state bound below the true worst case
     original = certify_module.ellipsoid_Q
 
-    def ellipsoid_Q(F, lam, n):
-        return factor * original(F, lam, n)
+    def ellipsoid_Q(F, lam, n, eps=1e-8):
+        return factor * original(F, lam, n, eps)
 
     monkeypatch.setattr(certify_module, "ellipsoid_Q", ellipsoid_Q)
     c = certify(scalar_design, alpha=1.0)
