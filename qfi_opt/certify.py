@@ -433,13 +433,16 @@ _LAM_GRID = np.log(np.geomspace(0.02, 1.98, 9))
 _LAM_STEPS = 12
 
 
-def ellipsoid_bounds(Acl: Enclosure, n: int, *, search: Search = "full") -> Ellipsoids:
+def ellipsoid_bounds(
+    Acl: Enclosure, n: int, *, search: Search = "full", lam: Array | None = None
+) -> Ellipsoids:
     """The invariant-ellipsoid state bound of z' = Acl z + G dw/dt, ||dw/dt|| <= 1, G = [0; -I].
 
     lam is searched in (0, 2 |s|), s the spectral abscissa of Acl (log scale: 9 values and 12
     golden steps; "coarse" is the same, the Lyapunov solves are cheap), Q from
     :func:`ellipsoid_Q`; the best candidate is verified rigorously: Q > 0 and
     -[[Acl Q + Q Acl' + lam Q, G], [G', -lam I]] > 0 for every Acl in the enclosure.
+    ``lam`` given (one rate per instance) skips the search.
     """
     N, nz, _ = Acl.mid.shape
     nw = nz - n
@@ -468,7 +471,11 @@ def ellipsoid_bounds(Acl: Enclosure, n: int, *, search: Search = "full") -> Elli
         return t
 
     value.size = N  # type: ignore[attr-defined]
-    _search(value, _LAM_GRID, _LAM_STEPS, math.log(0.005), math.log(1.999))
+    if lam is None:
+        _search(value, _LAM_GRID, _LAM_STEPS, math.log(0.005), math.log(1.999))
+    else:
+        given = np.where(np.isfinite(lam) & (lam > 0), lam, np.nan)
+        value(np.log(given / rate))
     # verify at the best rate; where the enclosure's radius defeats the tight Q, retry with a
     # Q that leaves more room (a larger eps: a slightly larger ellipsoid)
     G = np.vstack([np.zeros((n, nw)), -np.eye(nw)])

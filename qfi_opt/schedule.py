@@ -510,7 +510,10 @@ def _certify_intervals(
                 _take(P.Bw, ok),
                 _take(P.dL, ok),
             )
-            ell[ok] = ellipsoid_bounds(_closed_loop_enclosure(okp, 0.0), s.n, search="coarse").gain
+            # at the rate that was best at the grid point on the left (no search per piece)
+            rate = s.points.ellipsoid.rate[okp.seg]
+            rate = np.where(np.isfinite(rate), rate, s.points.ellipsoid.rate[okp.seg + 1])
+            ell[ok] = ellipsoid_bounds(_closed_loop_enclosure(okp, 0.0), s.n, lam=rate).gain
         for k in np.flatnonzero(ok):
             i = int(seg[k])
             eg = float(obs.M[k] / abs(obs.beta[k]))
