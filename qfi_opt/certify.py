@@ -699,6 +699,11 @@ class Certificate:
         The bound on ||w|| a mismatched design's state bound rests on.
     BKw_norm : float
         A proven upper bound on ||B Kw|| (the coupling of e into x in (15)).
+    residual_gain : float
+        M0 ||B Kw + Bw|| / |beta0| (proven upper bound): how much sup ||w|| itself adds to the
+        ultimate ||x||. 0 when the float gains meet B Kw + Bw = 0 exactly (checked in rational
+        arithmetic); otherwise the rounding residual of a matched design (~1e-16 relative), or
+        the mismatch of a least-squares one. Included in the state bounds when w_max is given.
     error_bound_l1 : float or None
         With ``tight=True``: alpha times a proven bound on int ||exp(-L Bw s)|| ds, the tightest
         rigorous ultimate bound on ||e|| here (Theorem 1's alpha M / |beta| bounds that integral).
@@ -721,6 +726,7 @@ class Certificate:
     ellipsoid_rate: float | None
     w_max: float | None
     BKw_norm: float
+    residual_gain: float
     error_bound_l1: float | None
     verified: bool
     notes: tuple[str, ...] = field(default=())
@@ -780,6 +786,7 @@ class Certificate:
                 "beta": self.beta,
                 "error_bound": self.error_bound,
                 "error_bound_l1": self.error_bound_l1,
+                "residual_gain": self.residual_gain,
                 "state_bound": self.state_bound,
                 "state_bounds": dict(self.state_bounds),
                 "observer_certificate": self.observer.as_dict(),
@@ -792,6 +799,20 @@ class Certificate:
             }
         )
         return out
+
+
+def _residual_is_zero(design: Design) -> bool:
+    """B Kw + Bw = 0 exactly for the float matrices (rational arithmetic; small matrices)."""
+    from fractions import Fraction
+
+    p = design.plant
+    B = [[Fraction(x) for x in row] for row in p.B.tolist()]
+    Kw = [[Fraction(x) for x in row] for row in design.Kw.tolist()]
+    for i in range(p.n):
+        for j in range(p.nw):
+            if sum((B[i][k] * Kw[k][j] for k in range(p.m)), Fraction(p.Bw[i, j])) != 0:
+                return False
+    return True
 
 
 def _times(alpha: float, gain: float) -> float:
@@ -878,6 +899,24 @@ def certify(
             Q_ell, rate = arr.ellipsoid.Q[0], float(arr.ellipsoid.rate[0])
         else:
             notes.append("the invariant-ellipsoid LMI gave no verified bound")
+    # Theorem 2 (b) needs B Kw + Bw = 0 exactly; the float gains meet it only to rounding, and
+    # the residual r couples w itself into x: x' = (A + BK) x + B Kw e + r w. Its effect,
+    # residual_gain * sup ||w|| (residual_gain = M0 ||r|| / |beta0|, proven), is part of the
+    # claim: added to every state bound when w_max is given, stated otherwise.
+    residual_gain = 0.0 if _residual_is_zero(design) else float(arr.mismatch_gain[0])
+    if design.matched and residual_gain > 0:
+        if w_max is not None:
+            extra = _times(w_max, residual_gain)
+            bounds = {k: (v + extra) * _UP for k, v in bounds.items()}
+            notes.append(
+                f"the state bounds include {extra:.3g} for the rounding residual of B Kw + Bw "
+                f"under ||w|| <= w_max = {w_max:g}"
+            )
+        else:
+            notes.append(
+                f"the state bounds hold up to {residual_gain:.3g} * sup||w||: the float gains "
+                f"meet B Kw + Bw = 0 only to rounding (give w_max to include it)"
+            )
     if not obs.verified:
         notes.append("no (M, beta) of -L Bw verified")
     if not cl.verified:
@@ -897,6 +936,7 @@ def certify(
         ellipsoid_rate=rate,
         w_max=w_max,
         BKw_norm=float(arr.BKw_norm[0]),
+        residual_gain=residual_gain if design.matched else float(arr.mismatch_gain[0]),
         error_bound_l1=_times(alpha, float(arr.error_l1_gain[0])) if tight else None,
         verified=verified,
         notes=tuple(notes),

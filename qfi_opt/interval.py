@@ -4,7 +4,10 @@ between grid points.
 :class:`IntervalFunction` walks the instructions of an SX ``casadi.Function`` and evaluates them
 in interval arithmetic on a stack of intervals [lo, hi], rounding every bound outward, so the
 result encloses every value the function takes on each interval. The enclosure is tightened by
-the mean-value form f(X) in f(c) + f'(X) (X - c), with f' the CasADi derivative.
+the mean-value form f(X) in f(c) + f'(X) (X - c), with f' the CasADi derivative (by the caller,
+:mod:`qfi_opt.schedule`), which is valid only where f is continuous: :meth:`IntervalFunction.may_jump`
+flags intervals on which a comparison of f may switch. A value that may be NaN in CasADi's own
+evaluation (e.g. sqrt of a negative number) makes every output that depends on it [-inf, inf].
 
 Supported operations: + - * /, negation, powers, sqrt, exp, log, sin, cos, tan, atan, tanh,
 sinh, cosh, abs, min, max, 1/x, the comparisons <= and < and if-else-zero (as CasADi's
@@ -14,6 +17,7 @@ then cannot be certified between grid points, which the schedule reports).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -30,6 +34,7 @@ Array = NDArray[np.float64]
 
 _REL = 4.0 * 2.0**-52  # outward rounding: a few ulps, covers libm's error on transcendentals
 _ABS = 1e-300
+_U = 2.0**-53
 
 
 def _out(lo: Array, hi: Array) -> tuple[Array, Array]:
@@ -75,6 +80,27 @@ def _intpow(a: Array, b: Array, k: int) -> tuple[Array, Array]:
     return _out(lo, np.maximum(np.abs(a), np.abs(b)) ** k)
 
 
+def _may_contain(a: Array, b: Array, offset: float, period: float) -> NDArray[np.bool_]:
+    """True where a point offset + k period (k an integer) may lie in [a, b] (conservative).
+
+    ``offset`` and ``period`` are the float values of exact reals (pi / 2, 2 pi, ...), each within
+    a few ulps. The quotients q = (x - offset) / period are then within 4 u (|q| + (|offset| + 1)
+    / period) of the exact ones (the offset's and period's errors, the subtraction's and the
+    division's rounding); eps is twice that, so an integer in [q_a - eps, q_b + eps] is reported
+    whenever one lies in the exact range. (A plain float test ``offset + period k <= b`` misses
+    extrema and poles within rounding distance of an endpoint, e.g. the pole of tan at pi / 2 in
+    [np.pi / 2, 2], since np.pi / 2 < pi / 2.)
+    """
+    with np.errstate(invalid="ignore", over="ignore"):
+        qa = (a - offset) / period
+        qb = (b - offset) / period
+        slack = (abs(offset) + 1.0) / period
+        ea = 8.0 * _U * (np.abs(qa) + slack)
+        eb = 8.0 * _U * (np.abs(qb) + slack)
+        hit = np.floor(qb + eb) >= np.ceil(qa - ea)
+    return np.asarray(hit | ~np.isfinite(qa) | ~np.isfinite(qb))
+
+
 def _periodic(
     fun: Callable[[Array], Array], a: Array, b: Array, peak: float
 ) -> tuple[Array, Array]:
@@ -82,10 +108,8 @@ def _periodic(
     fa, fb = fun(a), fun(b)
     lo, hi = np.minimum(fa, fb), np.maximum(fa, fb)
     two_pi = 2.0 * np.pi
-    k_max = np.ceil((a - peak) / two_pi)  # a peak peak + 2 pi k inside [a, b]
-    has_max = peak + two_pi * k_max <= b
-    k_min = np.ceil((a - peak - np.pi) / two_pi)
-    has_min = peak + np.pi + two_pi * k_min <= b
+    has_max = _may_contain(a, b, peak, two_pi)  # a peak peak + 2 pi k inside [a, b]
+    has_min = _may_contain(a, b, peak + np.pi, two_pi)
     wide = (b - a) >= two_pi
     hi = np.where(has_max | wide, 1.0, hi)
     lo = np.where(has_min | wide, -1.0, lo)
@@ -118,8 +142,9 @@ _UNARY: dict[int, Callable[[Array, Array], tuple[Array, Array]]] = {
 
 
 def _tan(a: Array, b: Array) -> tuple[Array, Array]:
-    pole = np.floor((a - np.pi / 2) / np.pi) != np.floor((b - np.pi / 2) / np.pi)
+    pole = _may_contain(a, b, np.pi / 2, np.pi)
     lo, hi = _monotone(np.tan, a, b)
+    pole |= ~(lo <= hi)  # a pole missed by rounding would show as an inverted range
     return np.where(pole, -np.inf, lo), np.where(pole, np.inf, hi)
 
 
@@ -166,6 +191,27 @@ def _binary(op: int, a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Arr
     raise ModelError(f"interval evaluation does not support the CasADi operation {op}")
 
 
+def _may_be_nan(op: int, a: Array, b: Array, c: Array, d: Array) -> NDArray[np.bool_]:
+    """Where the operation may produce NaN (or an infinity that later gives NaN) from finite
+    operands in [a, b] (and [c, d] for binary ones): outside the domain of sqrt, log and real
+    powers, and 1/x or y/x for an x interval containing 0."""
+    with np.errstate(invalid="ignore"):
+        if op == ca.OP_SQRT:
+            return np.asarray(a < 0)
+        if op == ca.OP_LOG:
+            return np.asarray(a <= 0)
+        if op == ca.OP_INV:
+            return np.asarray((a <= 0) & (b >= 0))
+        if op == ca.OP_DIV:
+            return np.asarray((c <= 0) & (d >= 0))
+        if op in (ca.OP_POW, ca.OP_CONSTPOW):
+            exact_int = (c == d) & (np.round(c) == c) & (np.abs(c) < 64)
+            if np.all(exact_int):  # the integer powers of _binary: 1/0 only for k < 0
+                return np.asarray((c < 0) & (a <= 0) & (b >= 0))
+            return np.asarray(a <= 0)  # exp(y log x) needs x > 0
+    return np.zeros(np.shape(a), dtype=bool)
+
+
 @dataclass(frozen=True, eq=False)
 class IntervalFunction:
     """A CasADi SX function of one scalar input, evaluated on intervals.
@@ -182,12 +228,33 @@ class IntervalFunction:
             raise ModelError("interval evaluation needs an SX function (expand the model)")
 
     def natural(self, lo: Array, hi: Array) -> list[tuple[Array, Array]]:
-        """The natural interval extension on each [lo_k, hi_k]: per output (lo, hi) of shape (K, nnz)."""
+        """The natural interval extension on each [lo_k, hi_k]: per output (lo, hi) of shape (K, nnz).
+
+        Every value is tracked together with whether it may be NaN in CasADi's own evaluation
+        (sqrt or log of a negative number, a power of a negative base, a division by zero, a NaN
+        constant). Such a value cannot be enclosed by real bounds: later operations can turn NaN
+        into any number (fmax(NaN, x) = x, NaN <= y is 0), so every output that depends on one is
+        [-inf, inf] on that interval.
+        """
+        return self._run(lo, hi)[0]
+
+    def may_jump(self, lo: Array, hi: Array) -> NDArray[np.bool_]:
+        """True where the function may be discontinuous on [lo_k, hi_k]: a comparison (<=, <) or
+        an if-else-zero condition of it is not decided on the whole interval.
+
+        CasADi differentiates a comparison as 0, so the mean-value form f(c) + f'(X) (X - c) is
+        wrong across a jump (f = 3 (v > 5) has f' = 0); it is valid only where this is False.
+        """
+        return self._run(lo, hi)[1]
+
+    def _run(self, lo: Array, hi: Array) -> tuple[list[tuple[Array, Array]], NDArray[np.bool_]]:
         f = self.fun
         lo = np.atleast_1d(np.asarray(lo, dtype=np.float64))
         hi = np.atleast_1d(np.asarray(hi, dtype=np.float64))
         work_lo: dict[int, Array] = {}
         work_hi: dict[int, Array] = {}
+        work_nan: dict[int, NDArray[np.bool_]] = {}
+        jumps = np.zeros(lo.shape, dtype=bool)
         outs = [
             (np.zeros((lo.size, f.nnz_out(i))), np.zeros((lo.size, f.nnz_out(i))))
             for i in range(f.n_out())
@@ -200,21 +267,35 @@ class IntervalFunction:
                 const = float(f.instruction_constant(k))
                 work_lo[res[0]] = np.full(lo.shape, const)
                 work_hi[res[0]] = np.full(lo.shape, const)
+                work_nan[res[0]] = np.full(lo.shape, math.isnan(const))
             elif op == ca.OP_INPUT:
                 work_lo[res[0]], work_hi[res[0]] = lo, hi
+                work_nan[res[0]] = np.isnan(lo) | np.isnan(hi)
             elif op == ca.OP_OUTPUT:
                 o_lo, o_hi = outs[res[0]]
-                o_lo[:, res[1]] = work_lo[ins[0]]
-                o_hi[:, res[1]] = work_hi[ins[0]]
+                nan = work_nan[ins[0]]
+                o_lo[:, res[1]] = np.where(nan, -np.inf, work_lo[ins[0]])
+                o_hi[:, res[1]] = np.where(nan, np.inf, work_hi[ins[0]])
             elif op == ca.OP_ASSIGN:
                 work_lo[res[0]], work_hi[res[0]] = work_lo[ins[0]], work_hi[ins[0]]
+                work_nan[res[0]] = work_nan[ins[0]]
             elif op in _UNARY:
-                work_lo[res[0]], work_hi[res[0]] = _UNARY[op](work_lo[ins[0]], work_hi[ins[0]])
+                a, b = work_lo[ins[0]], work_hi[ins[0]]
+                work_nan[res[0]] = work_nan[ins[0]] | _may_be_nan(op, a, b, a, b)
+                work_lo[res[0]], work_hi[res[0]] = _UNARY[op](a, b)
             else:
                 a, b = work_lo[ins[0]], work_hi[ins[0]]
                 c, d = work_lo[ins[1]], work_hi[ins[1]]
-                work_lo[res[0]], work_hi[res[0]] = _binary(op, a, b, c, d)
-        return outs
+                nan = work_nan[ins[0]] | work_nan[ins[1]] | _may_be_nan(op, a, b, c, d)
+                work_nan[res[0]] = nan
+                r_lo, r_hi = _binary(op, a, b, c, d)
+                work_lo[res[0]], work_hi[res[0]] = r_lo, r_hi
+                if op in (ca.OP_LE, ca.OP_LT):  # an undecided indicator may switch inside
+                    jumps |= (r_lo != r_hi) | nan
+                elif op == ca.OP_IF_ELSE_ZERO:
+                    decided = ((a == 0.0) & (b == 0.0)) | (a > 0.0) | (b < 0.0)
+                    jumps |= ~decided | work_nan[ins[0]]
+        return outs, jumps
 
 
 def to_enclosure(lo: Array, hi: Array) -> Enclosure:

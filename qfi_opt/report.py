@@ -88,6 +88,7 @@ SPEED_KEYS = (
     "state_gain",
     "margin_observer",
     "margin_closed_loop",
+    "residual_gain",
     "verified",
 )
 #: The keys of an interval certificate in certificate.json (besides matching and the bounds).
@@ -981,6 +982,16 @@ def _html(data: dict[str, Any], images: Mapping[str, bytes]) -> str:
             f'<p class="note">On {len(sampled)} of {len(d["intervals"])} intervals the matching '
             f"condition B(v) Kw(v) + Bw(v) = 0 between grid points is checked at sampled values, "
             f"not proven (column “B Kw + Bw = 0” below).</p>"
+        )
+    residual = [
+        r["residual_gain"] for r in d["speeds"] if isinstance(r["residual_gain"], int | float)
+    ]
+    if residual and max(residual) > 0:
+        add(
+            f'<p class="note">The state bounds hold up to {_num(max(residual), 2)} × sup ||w|| '
+            f"(at most, over the grid): the deployed float gains meet B Kw + Bw = 0 only to "
+            f"rounding, and that residual couples w itself into x (column residual_gain of "
+            f"certificate.json).</p>"
         )
     # --- key figures ---
     rows = d["speeds"]

@@ -74,8 +74,9 @@ class IntervalCertificate:
     the cascade and the invariant ellipsoid of (15) verified on the piece's enclosure); ``beta``/``beta0`` the
     worst certified decay rates of -L Bw and A + B K; ``pieces`` how many sub-intervals the proof
     needed. ``matching`` says how B(v) Kw(v) + Bw(v) = 0 is known on the interval: "proven"
-    (B(v) has full row rank at every v of it, by an enclosure of B B'), or "sampled" (the residual
-    is below MATCH_RTOL at MATCH_SAMPLES values: a check, not a proof).
+    (Bw(v) in the range of B(v) at every v of it, see ``_matching_proven``), or "sampled" (the
+    residual is below MATCH_RTOL at MATCH_SAMPLES values: a check, not a proof; then
+    ``state_gain`` is inf while the stability proof stands).
     """
 
     lo: float
@@ -303,6 +304,7 @@ class Schedule:
             ellipsoid_rate=float(pts.ellipsoid.rate[k]) if finite_ell else None,
             w_max=None,
             BKw_norm=float(pts.BKw_norm[k]),
+            residual_gain=float(pts.mismatch_gain[k]),
             error_bound_l1=l1_error * alpha if math.isfinite(l1_error) else None,
             verified=bool(pts.verified[k]),
         )
@@ -334,6 +336,7 @@ class Schedule:
                     "state_gain": float(pts.state_gain[k]),
                     "margin_observer": float(pts.observer.margin[k]),
                     "margin_closed_loop": float(pts.closed_loop.margin[k]),
+                    "residual_gain": float(pts.mismatch_gain[k]),
                     "verified": bool(pts.verified[k]),
                 }
             )
@@ -389,6 +392,32 @@ class _PlantIntervals:
         dlo, dhi = self.derivative.natural(lo, hi)[0]
         return self._split(dlo, dhi)
 
+    def natural(self, lo: Array, hi: Array) -> tuple[Enclosure, Enclosure, Enclosure]:
+        """A, B, Bw over each [lo, hi] by the natural extension (valid even across jumps)."""
+        vlo, vhi = self.value.natural(lo, hi)[0]
+        return self._split(vlo, vhi)
+
+    def may_jump(self, lo: Array, hi: Array) -> NDArray[np.bool_]:
+        """True where A, B or Bw may be discontinuous on [lo, hi] (see IntervalFunction.may_jump):
+        there the mean-value form is invalid and the natural extension is used instead."""
+        return self.value.may_jump(lo, hi)
+
+
+def _radius(lo: Array, hi: Array, c: Array) -> Array:
+    """An upper bound on |v - c| for every v in [lo, hi].
+
+    Not (hi - lo) / 2: c = fl((lo + hi) / 2) is rounded (by up to u |c|, far more than the
+    interval's half width times u when the interval is narrow), so the distance to the farther
+    end is taken, rounded up.
+    """
+    return np.maximum(hi - c, c - lo) * (1 + 4 * _U)
+
+
+def _where(mask: NDArray[np.bool_], a: Enclosure, b: Enclosure) -> Enclosure:
+    """a on the stack's entries where mask holds, else b."""
+    m = mask[:, None, None]
+    return Enclosure(np.where(m, a.mid, b.mid), np.where(m, a.rad, b.rad))
+
 
 def _widen(center: Enclosure, slope: Enclosure, r: Array) -> Enclosure:
     """center + slope * [-r, r] (the mean-value form), rounded outward."""
@@ -402,7 +431,7 @@ def _gain_enclosure(
 ) -> tuple[Enclosure, Enclosure, Array]:
     """The linearly interpolated gain over [lo, hi] within [v0, v1]: at the centre, its slope, and r."""
     c = 0.5 * (lo + hi)
-    r = 0.5 * (hi - lo) * (1 + 4 * _U)
+    r = _radius(lo, hi, c)
     h = v1 - v0
     slope = (G1 - G0) / h[:, None, None]
     Gc = G0 + ((c - v0) / h)[:, None, None] * (G1 - G0)
@@ -444,6 +473,12 @@ def _enclose(
     Fc = -(Lc @ Bwc)
     dF = -(dL @ Bw_S + L_S @ dBw)
     F = _widen(Fc, dF, r)
+    jump = pi.may_jump(lo, hi)
+    if jump.any():  # the mean-value form does not hold across a jump: natural extensions there
+        An, Bn, Bwn = pi.natural(lo, hi)
+        AK = _where(jump, An + Bn @ K_S, AK)
+        F = _where(jump, -(L_S @ Bwn), F)
+        Bw_S = _where(jump, Bwn, Bw_S)
     return _Pieces(seg, lo, hi, AK, F, Bw_S, dL)
 
 
@@ -608,9 +643,13 @@ def _closed_loop_enclosure(p: _Pieces, rate: float) -> Enclosure:
     mid = np.zeros((K, n + nw, n + nw))
     rad = np.zeros_like(mid)
     mid[:, :n, :n], rad[:, :n, :n] = p.AK.mid, p.AK.rad
+    # B Kw = -Bw + r with ||r|| <= MATCH_RTOL ||Bw|| (the residual test): every entry of r is
+    # within MATCH_RTOL ||Bw||, also where Bw has a zero entry (an elementwise-relative allowance
+    # missed the float pinv's residual there, ~1e-16)
+    nbw = norm2_upper(p.Bw)[:, None, None]
     mid[:, :n, n:], rad[:, :n, n:] = (
         -p.Bw.mid,
-        p.Bw.rad + MATCH_RTOL * (np.abs(p.Bw.mid) + p.Bw.rad),
+        (p.Bw.rad + MATCH_RTOL * nbw) * (1 + 4 * _U),
     )
     mid[:, n:, n:], rad[:, n:, n:] = p.F.mid, p.F.rad
     rad[:, n:, :n] = rate * (np.abs(p.dL.mid) + p.dL.rad) * (1 + 4 * _U)
@@ -713,24 +752,55 @@ def _time_varying(
 MATCH_SAMPLES = 16
 
 
-def _full_row_rank(pi: _PlantIntervals, lo: Array, hi: Array) -> NDArray[np.bool_]:
-    """True where B(v) has full row rank for every v in [lo, hi] (proven).
+def _matching_proven(pi: _PlantIntervals, lo: Array, hi: Array) -> NDArray[np.bool_]:
+    """True where Bw(v) lies in the range of B(v) for every v in [lo, hi] (proven).
 
-    W = B B' over the piece is enclosed (mean-value form of B); with C = mid(W)^-1,
-    ||C W - I|| < 1 for every member proves W, hence B B', nonsingular.
+    The rows where B(v) is exactly 0 on the whole piece (its natural interval extension is
+    [0, 0]: structural zeros, as in B = [0; b(v)]) must be exactly 0 in Bw(v) too, and the other
+    rows of B(v) must have full row rank on the piece: W = B_r B_r' is enclosed (mean-value form,
+    or the natural extension across a jump) and ||C W - I|| < 1 with C = mid(W)^-1 proves W
+    nonsingular. Then B_r's range is everything on those rows, and B Kw + Bw = 0 has an exact
+    solution Kw(v) at every v.
     """
+    n, m, nw = pi.n, pi.m, pi.nw
+    K = lo.size
+    vlo, vhi = pi.value.natural(lo, hi)[0]
+
+    def block(arr: Array, a: int, cols: int) -> Array:
+        return arr[:, a : a + n * cols].reshape(K, cols, n).transpose(0, 2, 1)
+
+    zero_B = np.all((block(vlo, n * n, m) == 0) & (block(vhi, n * n, m) == 0), axis=2)
+    off = n * n + n * m
+    zero_Bw = np.all((block(vlo, off, nw) == 0) & (block(vhi, off, nw) == 0), axis=2)
+    out = np.zeros(K, dtype=bool)
+    candidates = np.all(~zero_B | zero_Bw, axis=1)
+    if not candidates.any():
+        return out
     c = 0.5 * (lo + hi)
     _, Bc, _ = pi.at_points(c)
     _, dB, _ = pi.derivatives(lo, hi)
-    B_S = _widen(Bc, dB, 0.5 * (hi - lo) * (1 + 4 * _U))
-    W = B_S @ B_S.T
-    with np.errstate(all="ignore"):
-        try:
-            C = np.linalg.inv(W.mid)
-        except np.linalg.LinAlgError:
-            return np.zeros(lo.size, dtype=bool)
-    R = exact(C) @ W - exact(np.broadcast_to(np.eye(pi.n), W.mid.shape).copy())
-    return np.asarray(norm2_upper(R) < 1.0)
+    B_S = _widen(Bc, dB, _radius(lo, hi, c))
+    jump = pi.may_jump(lo, hi)
+    if jump.any():  # no mean-value form across a jump
+        B_S = _where(jump, pi.natural(lo, hi)[1], B_S)
+    for pattern in np.unique(zero_B[candidates], axis=0):
+        sel = np.flatnonzero(candidates & np.all(zero_B == pattern, axis=1))
+        rows = np.flatnonzero(~pattern)
+        if rows.size == 0:  # B and Bw both 0 on the piece: nothing to match
+            out[sel] = True
+            continue
+        if rows.size > m:  # more rows than inputs: never of full row rank
+            continue
+        Br = Enclosure(B_S.mid[sel][:, rows], B_S.rad[sel][:, rows])
+        W = Br @ Br.T
+        with np.errstate(all="ignore"):
+            try:
+                C = np.linalg.inv(W.mid)
+            except np.linalg.LinAlgError:
+                continue
+        eye = exact(np.broadcast_to(np.eye(rows.size), W.mid.shape).copy())
+        out[sel] = np.asarray(norm2_upper(exact(C) @ W - eye) < 1.0)
+    return out
 
 
 def _check_matching_between(
@@ -743,20 +813,20 @@ def _check_matching_between(
     """How B(v) Kw(v) + Bw(v) = 0 is known between grid points; withdraw claims where it fails.
 
     The state bounds and the time-varying certificate rest on x' = (A + B K) x + B Kw e, i.e. on
-    the matching condition at every v. It is proven on an interval when B(v) B(v)' > 0 for every
-    v in it (B(v) of full row rank: every Bw is in its range), from the mean-value enclosure of
-    B; otherwise it is checked at MATCH_SAMPLES values inside the interval and labelled "sampled".
+    the matching condition at every v. It is proven on an interval by :func:`_matching_proven`
+    (bisecting up to 64 pieces); otherwise it is checked at MATCH_SAMPLES values inside the
+    interval and labelled "sampled", and the interval keeps its stability proof but gets no state
+    bound (a sampled check proves nothing between its samples).
     """
     lo, hi = grid[:-1], grid[1:]
     proven = np.zeros(lo.size, dtype=bool)
-    if pi.m >= pi.n:
-        for split in (1, 4, 16, 64):  # bisect until B(v) B(v)' is proven nonsingular on every piece
-            todo = np.flatnonzero(~proven)
-            if todo.size == 0:
-                break
-            edges = lo[todo, None] + (hi - lo)[todo, None] * np.linspace(0, 1, split + 1)[None, :]
-            a, b = edges[:, :-1].ravel(), edges[:, 1:].ravel()
-            proven[todo] = _full_row_rank(pi, a, b).reshape(todo.size, split).all(axis=1)
+    for split in (1, 4, 16, 64):  # bisect until matching is proven on every piece
+        todo = np.flatnonzero(~proven)
+        if todo.size == 0:
+            break
+        edges = lo[todo, None] + (hi - lo)[todo, None] * np.linspace(0, 1, split + 1)[None, :]
+        a, b = edges[:, :-1].ravel(), edges[:, 1:].ravel()
+        proven[todo] = _matching_proven(pi, a, b).reshape(todo.size, split).all(axis=1)
     frac = (np.arange(MATCH_SAMPLES) + 0.5) / MATCH_SAMPLES
     v = (lo[:, None] + frac[None, :] * np.diff(grid)[:, None]).ravel()
     bad = np.zeros((grid.size - 1, MATCH_SAMPLES), dtype=bool)
@@ -781,6 +851,8 @@ def _check_matching_between(
                 f"residual ||B Kw + Bw|| / ||Bw|| = {resid[k] / nbw[k]:.3g}, Assumption 3): no "
                 f"state bound",
             )
+        elif not proven[i]:
+            cert = dataclasses.replace(cert, state_gain=math.inf)  # stability stays proven
         out.append(dataclasses.replace(cert, matching=how))
     return out
 
@@ -928,7 +1000,7 @@ def schedule(
     intervals, pieces = _certify_intervals(pi, draft, depth)
     intervals = _check_matching_between(pi, plant, parameter, g, intervals)
     report(0.85, "intervals certified")
-    if all(c.verified for c in intervals):
+    if all(c.verified and c.matching == "proven" for c in intervals):
         tv = _time_varying(pi, draft, pieces, rate_bound)
     else:
         # a common Lyapunov function of the certified pieces says nothing about the others
@@ -939,7 +1011,8 @@ def schedule(
             np.eye(n + nw),
             rate_bound,
             observer,
-            "not every grid interval is certified for frozen values of the parameter",
+            "not every grid interval is certified for frozen values of the parameter, or the "
+            "matching condition is only sampled on some",
         )
     report(1.0, "time-varying certificate")
     return Schedule(
