@@ -759,8 +759,8 @@ class Certificate:
             b0, b = cl.beta, self.beta
             if abs(b - b0) > 1e-9 * abs(b0):
                 phi = (np.exp(b * t) - np.exp(b0 * t)) / (b - b0)
-            else:
-                phi = t * np.exp(b0 * t)
+            else:  # (e^{bt} - e^{b0 t}) / (b - b0) -> t e^{max(b, b0) t} bounds it from above
+                phi = t * np.exp(max(b, b0) * t)
             transient = cl.M * np.exp(b0 * t) * x0n + cl.M * self.BKw_norm * self.M * e0n * phi
             out = np.minimum(out, self.state_bounds["cascade"] + transient)
         if (

@@ -411,10 +411,11 @@ def _wind_rate_bound(
     )
     g = ca.densify(ca.vertcat(model.module.crosswind(v_w, params)))
     edges = np.linspace(float(schedule.grid[0]), float(schedule.grid[-1]), 257)
+    fun = IntervalFunction(ca.Function("g", [vs], [g, ca.densify(ca.jacobian(g, vs))]))
     try:
-        (g_lo, g_hi), (d_lo, d_hi) = IntervalFunction(
-            ca.Function("g", [vs], [g, ca.densify(ca.jacobian(g, vs))])
-        ).natural(edges[:-1], edges[1:])
+        (g_lo, g_hi), (d_lo, d_hi) = fun.natural(edges[:-1], edges[1:])
+        if fun.may_jump(edges[:-1], edges[1:]).any():
+            return None  # CasADi's derivative is 0 across a jump: sup|g'| would be wrong
     except ModelError:
         return None
     G0 = float(np.sqrt(np.square(np.maximum(np.abs(g_lo), np.abs(g_hi)).max(axis=0)).sum()))

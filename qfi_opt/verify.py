@@ -152,7 +152,8 @@ def _split(S: Enclosure | ArrayLike) -> tuple[Array, Array]:
     e = _enc(S).sym()
     with np.errstate(over="ignore", invalid="ignore"):
         r = np.sqrt(np.square(e.rad).sum(axis=(-2, -1)))
-    return e.mid, np.where(np.isnan(r), np.inf, _up(r, 8))
+    n = e.mid.shape[-1]  # the Frobenius sum has n^2 roundings
+    return e.mid, np.where(np.isnan(r), np.inf, _up(r, n * n + 8))
 
 
 def is_positive_definite(
