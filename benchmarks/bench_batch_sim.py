@@ -40,28 +40,36 @@ not used: a spawned child inherits its parent's high-water mark on Linux).
 from __future__ import annotations
 
 import os
+import sys
 
-# Single-threaded BLAS unless the caller says otherwise (as bench_design.py).
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+# This script's folder first on sys.path, so that `_common` is found however the script is started.
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+# Before numpy: importing _common sets OPENBLAS_NUM_THREADS / OMP_NUM_THREADS unless they are set.
+from _common import (
+    GiB,
+    interleaved,
+    mem_available,
+    print_machine,
+    print_top_entries,
+    proc_status_mib,
+    reset_peak_rss,
+    run_child,
+)
+
+# isort: split
 
 import argparse
 import cProfile
 import importlib
-import importlib.metadata
-import io
 import itertools
 import json
-import platform
 import pstats
 import resource
 import statistics
-import subprocess
-import sys
-import sysconfig
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
@@ -83,7 +91,6 @@ X0 = np.array([0.01, 0.0])
 T_FINAL, DT = 10.0, 0.01
 REF_RTOL, REF_ATOL_REL = 1e-12, 1e-14
 MEM_TIMEOUT = 1200.0  # seconds allowed for one memory subprocess
-GiB = 2**30
 
 
 def speeds(N: int) -> np.ndarray:
@@ -363,53 +370,17 @@ def print_profile(s: Any, v: np.ndarray, top: int) -> None:
     pr.enable()
     run_qfi(s, v)
     pr.disable()
-    buf = io.StringIO()
-    stats = pstats.Stats(pr, stream=buf)
-    raw: dict[Any, Any] = stats.stats  # type: ignore[attr-defined]
+    raw: dict[Any, Any] = pstats.Stats(pr).stats  # type: ignore[attr-defined]
     total = max(val[3] for key, val in raw.items() if key[2] == "simulate_batch")
     print()
     print(
         f"cProfile of one simulate_batch at N = {v.size} ({1e3 * total:.0f} ms under the "
         f"profiler). Top {top} by own time:"
     )
-    stats.sort_stats("tottime").print_stats(top)
-    lines = buf.getvalue().splitlines()
-    start = next(i for i, line in enumerate(lines) if "ncalls" in line)
-    purelib = sysconfig.get_paths()["purelib"] + "/"
-    for line in lines[start : start + top + 1]:
-        print("  " + line.replace(purelib, "").replace(os.getcwd() + "/", "")[:150])
+    print_top_entries(pr, top)
 
 
 # --- memory: one subprocess per N ---------------------------------------------------------------
-
-
-def proc_status_mib(*keys: str) -> dict[str, float]:
-    """Fields of /proc/self/status in MiB (VmRSS: resident now; VmHWM: its peak)."""
-    out = {}
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            key = line.split(":")[0]
-            if key in keys:
-                out[key] = int(line.split()[1]) / 1024
-    return out
-
-
-def reset_peak_rss() -> bool:
-    """Reset VmHWM to the current RSS (Linux >= 4.0); False when not possible."""
-    try:
-        with open("/proc/self/clear_refs", "w") as fh:
-            fh.write("5")
-        return True
-    except OSError:
-        return False
-
-
-def mem_available() -> int:
-    with open("/proc/meminfo") as fh:
-        for line in fh:
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    return 0
 
 
 def vm_size() -> int:
@@ -457,45 +428,7 @@ def child(N: int) -> int:
     return 0
 
 
-def run_child(N: int) -> dict[str, Any] | None:
-    cmd = [sys.executable, os.path.abspath(__file__), "--child", str(N)]
-    try:
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=MEM_TIMEOUT, check=False)
-    except subprocess.TimeoutExpired:
-        print(f"  N = {N}: killed after {MEM_TIMEOUT:.0f} s (no figure)")
-        return None
-    if out.returncode != 0:
-        print(f"  N = {N}: subprocess failed (rc {out.returncode}): {out.stderr.strip()[-400:]}")
-        return None
-    res: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
-    return res
-
-
 # --- main ---------------------------------------------------------------------------------------
-
-
-def print_machine() -> None:
-    print(f"python {platform.python_version()} on {platform.machine()}, {platform.system()}")
-    print(
-        f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}, "
-        f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}, os.cpu_count()={os.cpu_count()}, "
-        f"MemTotal {os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') / GiB:.1f} GiB, "
-        f"MemAvailable {mem_available() / GiB:.1f} GiB"
-    )
-    dists = ("numpy", "scipy", "casadi", "control", "qfi_opt")
-    print(", ".join(f"{d} {importlib.metadata.version(d)}" for d in dists))
-
-
-def interleaved(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, list[float]]:
-    for fn in fns.values():
-        fn()
-    out: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            out[name].append(time.perf_counter() - t0)
-    return out
 
 
 def accuracy(s: Any, acc_speeds: list[float], t: np.ndarray) -> None:
@@ -577,7 +510,9 @@ def main(argv: list[str] | None = None) -> int:
     stage_runs = 3 if quick else 5
 
     t_start = time.perf_counter()
-    print_machine()
+    print_machine(
+        ("numpy", "scipy", "casadi", "control", "qfi_opt"), lqr_backend=False, memory=True
+    )
     s = make_schedule()
     t = time_grid()
     print(
@@ -676,7 +611,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"{last['N']}) exceeds 85 % of the {avail:.0f} MiB available"
                 )
                 continue
-        res = run_child(N)
+        res = run_child(__file__, N, MEM_TIMEOUT)
         if res is None:
             continue
         if "error" in res:

@@ -27,24 +27,23 @@ n = 6 plant) follow.
 from __future__ import annotations
 
 import os
+import sys
 
-# Single-threaded BLAS unless the caller says otherwise: the matrices here are tiny, and on a
-# busy 2-core machine OpenBLAS worker threads waiting for a core made a 0.3 ms lqr take 16 ms.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+# This script's folder first on sys.path, so that `_common` is found however the script is started.
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+# Before numpy: importing _common sets OPENBLAS_NUM_THREADS / OMP_NUM_THREADS unless they are set.
+from _common import print_machine, print_top_entries
+
+# isort: split
 
 import argparse
 import cProfile
 import importlib
-import importlib.metadata
 import inspect
-import io
 import math
-import platform
 import pstats
 import statistics
-import sys
-import sysconfig
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
@@ -276,23 +275,6 @@ def ms(x: float) -> str:
     return f"{1e3 * x:8.2f}"
 
 
-def print_machine() -> None:
-    try:
-        import slycot  # noqa: F401
-
-        lqr_backend = "slycot"
-    except ImportError:
-        lqr_backend = "scipy (no slycot)"
-    print(f"python {platform.python_version()} on {platform.machine()}, {platform.system()}")
-    print(
-        f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}, "
-        f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}, os.cpu_count()={os.cpu_count()}"
-    )
-    dists = ("numpy", "scipy", "cvxpy", "clarabel", "casadi", "control", "qfi_opt")
-    print(", ".join(f"{d} {importlib.metadata.version(d)}" for d in dists))
-    print(f"control.lqr backend: {lqr_backend}")
-
-
 # (module, attribute path, label) -> a row; cumulative times, nested (not additive). A function
 # is found in the profile by its code object (file, first line, name); one this version of
 # qfi_opt does not have is listed as skipped. Module None: a builtin, matched by its name.
@@ -362,13 +344,8 @@ def print_profile(case: Case, reps: int) -> None:
         print(f"{label:<42} {nc / reps:7.1f} {1e3 * ct / reps:8.2f} {100 * share:5.1f}%")
     if skipped:
         print("  profile rows skipped (not found): " + ", ".join(skipped))
-    buf = io.StringIO()
-    pstats.Stats(pr, stream=buf).sort_stats("tottime").print_stats(8)
-    lines = buf.getvalue().splitlines()
-    start = next(i for i, line in enumerate(lines) if "ncalls" in line)
     print("top entries by own time (all calls):")
-    for line in lines[start : start + 9]:
-        print("  " + line.replace(sysconfig.get_paths()["purelib"] + "/", "")[:140])
+    print_top_entries(pr, 8, width=140, strip_cwd=False)
 
 
 def main(argv: list[str] | None = None) -> int:

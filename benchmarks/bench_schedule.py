@@ -28,24 +28,29 @@ child inherits its parent's high-water mark on Linux).
 from __future__ import annotations
 
 import os
+import sys
 
-# Single-threaded BLAS unless the caller says otherwise (as bench_design.py: the matrices are
-# tiny, and OpenBLAS worker threads waiting for a core distort the timings on a busy machine).
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+# This script's folder first on sys.path, so that `_common` is found however the script is started.
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+# Before numpy: importing _common sets OPENBLAS_NUM_THREADS / OMP_NUM_THREADS unless they are set.
+from _common import (
+    interleaved,
+    print_machine,
+    print_top_entries,
+    proc_status_mib,
+    reset_peak_rss,
+    run_child,
+)
+
+# isort: split
 
 import argparse
 import cProfile
 import importlib
-import importlib.metadata
-import io
 import json
-import platform
 import pstats
 import statistics
-import subprocess
-import sys
-import sysconfig
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
@@ -92,39 +97,8 @@ def run_lqr_loop(model: qfi_opt.SymbolicPlant, v: np.ndarray) -> list[np.ndarray
     return [control.lqr(A[k], B[k], Q, R)[0] for k in range(v.size)]
 
 
-def interleaved(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, list[float]]:
-    """Wall times [s] of each fn over ``repeats`` rounds (one call of each per round), after one
-    untimed call of each."""
-    for fn in fns.values():
-        fn()
-    out: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            out[name].append(time.perf_counter() - t0)
-    return out
-
-
 def ms(x: float, width: int = 8) -> str:
     return f"{1e3 * x:{width}.2f}"
-
-
-def print_machine() -> None:
-    try:
-        import slycot  # noqa: F401
-
-        lqr_backend = "slycot"
-    except ImportError:
-        lqr_backend = "scipy (no slycot)"
-    print(f"python {platform.python_version()} on {platform.machine()}, {platform.system()}")
-    print(
-        f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}, "
-        f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}, os.cpu_count()={os.cpu_count()}"
-    )
-    dists = ("numpy", "scipy", "cvxpy", "clarabel", "casadi", "control", "qfi_opt")
-    print(", ".join(f"{d} {importlib.metadata.version(d)}" for d in dists))
-    print(f"control.lqr backend: {lqr_backend}")
 
 
 # --- stages -----------------------------------------------------------------------------------
@@ -331,45 +305,17 @@ def print_profile(model: qfi_opt.SymbolicPlant, N: int, top: int) -> None:
     pr.enable()
     run_schedule(model, v)
     pr.disable()
-    buf = io.StringIO()
-    stats = pstats.Stats(pr, stream=buf)
-    raw: dict[Any, Any] = stats.stats  # type: ignore[attr-defined]
+    raw: dict[Any, Any] = pstats.Stats(pr).stats  # type: ignore[attr-defined]
     total = max(v[3] for k, v in raw.items() if k[2] == "schedule")
     print()
     print(
         f"cProfile of one schedule at N = {N} (profiler overhead inflates the times; "
         f"{1e3 * total:.0f} ms under the profiler). Top {top} by own time:"
     )
-    stats.sort_stats("tottime").print_stats(top)
-    lines = buf.getvalue().splitlines()
-    start = next(i for i, line in enumerate(lines) if "ncalls" in line)
-    purelib = sysconfig.get_paths()["purelib"] + "/"
-    for line in lines[start : start + top + 1]:
-        print("  " + line.replace(purelib, "").replace(os.getcwd() + "/", "")[:150])
+    print_top_entries(pr, top)
 
 
 # --- memory: one subprocess per N ---------------------------------------------------------------
-
-
-def proc_status_mib(*keys: str) -> dict[str, float]:
-    """Fields of /proc/self/status in MiB (VmRSS: resident now; VmHWM: its peak)."""
-    out = {}
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            key = line.split(":")[0]
-            if key in keys:
-                out[key] = int(line.split()[1]) / 1024
-    return out
-
-
-def reset_peak_rss() -> bool:
-    """Reset VmHWM to the current RSS (Linux >= 4.0); False when not possible."""
-    try:
-        with open("/proc/self/clear_refs", "w") as fh:
-            fh.write("5")
-        return True
-    except OSError:
-        return False
 
 
 def child(N: int) -> int:
@@ -397,23 +343,6 @@ def child(N: int) -> int:
         )
     )
     return 0
-
-
-def run_child(N: int) -> dict[str, Any] | None:
-    cmd = [sys.executable, os.path.abspath(__file__), "--child", str(N)]
-    t0 = time.perf_counter()
-    try:
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=MEM_TIMEOUT, check=False)
-    except subprocess.TimeoutExpired:
-        print(f"  N = {N}: killed after {MEM_TIMEOUT:.0f} s (no figure)")
-        return None
-    wall = time.perf_counter() - t0
-    if out.returncode != 0:
-        print(f"  N = {N}: subprocess failed (rc {out.returncode}): {out.stderr.strip()[-400:]}")
-        return None
-    res: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
-    res["wall"] = wall
-    return res
 
 
 # --- main ---------------------------------------------------------------------------------------
@@ -542,7 +471,7 @@ def main(argv: list[str] | None = None) -> int:
     print(hdr)
     print("-" * len(hdr))
     for N in n_mem:
-        res = run_child(N)
+        res = run_child(__file__, N, MEM_TIMEOUT)
         if res is None:
             continue
         at = {st: t for t, st in res["marks"]}

@@ -16,11 +16,18 @@ A ratio of 1.0 is a bound that is reached; every ratio must be >= 1 (soundness).
 
 from __future__ import annotations
 
-import argparse
 import os
+import sys
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+# This script's folder first on sys.path, so that `_common` is found however the script is started.
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+# Before numpy: importing _common sets OPENBLAS_NUM_THREADS / OMP_NUM_THREADS unless they are set.
+import _common  # noqa: F401
+
+# isort: split
+
+import argparse
 
 import numpy as np
 import scipy.integrate
