@@ -240,41 +240,49 @@ def plot_envelope_check(
     fig = plt.figure(figsize=(13.0, 7.4))
     gs = fig.add_gridspec(2, 2 * ncol)
     a_txt = f" (alpha = {alpha:g})" if alpha is not None else ""
-    ax = fig.add_subplot(gs[0, :ncol])
-    ax.plot(v, _positive(error_bound), "-", color="k", lw=1.6, label=f"certified bound{a_txt}")
-    ax.plot(
-        v,
-        _positive(sharp_error_bound),
-        "--",
-        color="0.45",
-        lw=1.2,
-        label="bound at the disturbance's own alpha",
+    panels = (
+        (
+            gs[0, :ncol],
+            error_bound,
+            sharp_error_bound,
+            max_error,
+            "o",
+            "C0",
+            "simulated max ||e(t)||",
+            "||w_hat - w||",
+            "Estimation error at each grid speed",
+        ),
+        (
+            gs[0, ncol:],
+            state_bound,
+            sharp_state_bound,
+            max_state,
+            "s",
+            "C1",
+            "simulated max ||x(t)|| (late)",
+            "||x||",
+            "State after the transient at each grid speed",
+        ),
     )
-    ax.plot(v, _positive(max_error), "o", ms=3.5, color="C0", label="simulated max ||e(t)||")
-    ax.set_yscale("log")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel("||w_hat - w||")
-    ax.set_title("Estimation error at each grid speed", fontsize=10)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7.5, loc="best")
-    ax = fig.add_subplot(gs[0, ncol:])
-    ax.plot(v, _positive(state_bound), "-", color="k", lw=1.6, label=f"certified bound{a_txt}")
-    if sharp_state_bound is not None:
-        ax.plot(
-            v,
-            _positive(sharp_state_bound),
-            "--",
-            color="0.45",
-            lw=1.2,
-            label="bound at the disturbance's own alpha",
-        )
-    ax.plot(v, _positive(max_state), "s", ms=3.5, color="C1", label="simulated max ||x(t)|| (late)")
-    ax.set_yscale("log")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel("||x||")
-    ax.set_title("State after the transient at each grid speed", fontsize=10)
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7.5, loc="best")
+    for cell, bound, sharp_bound, simulated, marker, color, label, ylabel, title in panels:
+        ax = fig.add_subplot(cell)
+        ax.plot(v, _positive(bound), "-", color="k", lw=1.6, label=f"certified bound{a_txt}")
+        if sharp_bound is not None:
+            ax.plot(
+                v,
+                _positive(sharp_bound),
+                "--",
+                color="0.45",
+                lw=1.2,
+                label="bound at the disturbance's own alpha",
+            )
+        ax.plot(v, _positive(simulated), marker, ms=3.5, color=color, label=label)
+        ax.set_yscale("log")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.set_title(title, fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7.5, loc="best")
     for j, (traj, env, sharp, title) in enumerate(runs):
         ax = fig.add_subplot(gs[1, 2 * j : 2 * j + 2])
         e_norm = _positive(np.linalg.norm(traj.e, axis=1))

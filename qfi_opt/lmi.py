@@ -126,14 +126,14 @@ def _observer_template(n: int, nw: int, bounded: bool) -> BatchSDP:
 
 def observer_gains(
     Bw: Array, decay: Array, max_norm: float | None = None
-) -> tuple[Array, list[str]]:
+) -> tuple[Array, BatchResult]:
     """Observer gains L with -L Bw Hurwitz at decay rate ``decay`` and ||L|| smallest.
 
     With P = P' >= I (nw x nw) and Z = P L: (-L Bw)'P + P(-L Bw) <= -2 decay P reads
     Z Bw + Bw'Z' - 2 decay P >= delta I; ||L|| <= ||P^-1|| ||Z|| <= ||Z||, and ||Z|| is minimised
     (Theorem 1 needs -L Bw Hurwitz; the paper asks for a law that is "not aggressive").
     ``max_norm`` adds ||Z|| <= max_norm. Bw: (N, n, nw), decay: (N,). Returns L (N, nw, n) and
-    the per-instance statuses.
+    the solve's result (per-instance statuses, Clarabel's iterations and time).
     """
     Bw = np.asarray(Bw, dtype=np.float64)
     N, n, nw = Bw.shape
@@ -144,19 +144,19 @@ def observer_gains(
     res = tpl.solve(*args)
     P = res.values["P"]
     L = np.linalg.solve(0.5 * (P + P.transpose(0, 2, 1)), res.values["Z"])
-    return np.asarray(L, dtype=np.float64), res.status
+    return np.asarray(L, dtype=np.float64), res
 
 
 def observer_gain_lmi(
     Bw: Array, decay: float, max_norm: float | None = None
 ) -> tuple[Array, SolveStats]:
     """The observer-gain LMI of :func:`observer_gains` for one plant; raises unless solved."""
-    L, status = observer_gains(Bw[None], np.array([decay]), max_norm)
+    L, res = observer_gains(Bw[None], np.array([decay]), max_norm)
     what = f"observer-gain LMI (decay {decay:g}" + (
-        f", ||L|| <= {max_norm:g})" if max_norm else ")"
+        f", ||L|| <= {max_norm:g})" if max_norm is not None else ")"
     )
-    raise_for_status(status[0], what)
-    return L[0], SolveStats(what, status[0], 0, 0.0)
+    raise_for_status(res.status[0], what)
+    return L[0], SolveStats(what, res.status[0], res.iterations, res.solve_time)
 
 
 @cache

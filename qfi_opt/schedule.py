@@ -877,8 +877,8 @@ def _observer_gains(
     rates = -np.linalg.eigvals(A + B @ K).real.max(axis=1)
     sigma = np.full(N, decay) if decay is not None else rates
     if observer == "scheduled":
-        L, status = lmi.observer_gains(Bw, sigma)
-        for k, st in enumerate(status):
+        L, res = lmi.observer_gains(Bw, sigma)
+        for k, st in enumerate(res.status):
             lmi.raise_for_status(st, f"observer-gain LMI at grid point {k} (decay {sigma[k]:.4g})")
         return L
     # one L for all grid points: the LMI at a subsample of them, then every grid point checked

@@ -307,7 +307,11 @@ class SymbolicPlant:
         n = self.n
         fun = self.jacobians
         if N > 1:
-            fun = self._maps.get(N) or self._maps.setdefault(N, self.jacobians.map(N))
+            if N not in self._maps:
+                if len(self._maps) >= 16:  # keep the cache of mapped Functions small
+                    self._maps.clear()
+                self._maps[N] = self.jacobians.map(N)
+            fun = self._maps[N]
         # a mapped Function stacks its N outputs side by side: (rows, N * cols)
         f0, A, B, Bw = (
             np.array(o, dtype=np.float64).reshape(n, N, -1).transpose(1, 0, 2) for o in fun(P)

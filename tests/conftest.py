@@ -147,3 +147,46 @@ def user_model_file(tmp_path: Path) -> Path:
 @pytest.fixture(scope="session")
 def check_envelope() -> Callable[..., float]:
     return envelope_ratio
+
+
+# x' = a x + b(v) (u + w), b(v) = 0.1 + (v - 3)^2: the input gain dips between grid points. On
+# the grid {1, 5}, b = 4.1 at both ends, so the interpolated K is constant, and at v = 3
+# (b = 0.1) a + b K > 0: the interpolated loop is unstable there (tests/test_schedule.py), and a
+# schedule or sweep over that grid must say "not certified".
+_DIP_MODEL = textwrap.dedent(
+    '''
+    """x' = a x + b(v) (u + w), b(v) = 0.1 + (v - 3)^2: the input gain dips between grid points."""
+
+    from __future__ import annotations
+
+    from dataclasses import dataclass
+    from typing import Any
+
+    from qfi_opt.symbolic import Signal, parameter
+
+    NAME = "dip"
+    STATES = (Signal("x", "1", "state"),)
+    INPUTS = (Signal("u", "1", "control input"),)
+    DISTURBANCES = (Signal("w", "1", "input perturbation"),)
+    WEIGHTS = {"Q": [[1.0]], "R": [[1.0]]}
+
+
+    @dataclass(frozen=True)
+    class Parameters:
+        a: float = parameter(1.0, "1/s", "drift coefficient", source="test")
+        v: float = parameter(3.0, "1", "scheduling parameter", source="test", lower=0.0)
+
+
+    def f(x: Any, u: Any, w: Any, p: Parameters) -> Any:
+        b = 0.1 + (p.v - 3.0) ** 2
+        return p.a * x[0] + b * (u[0] + w[0])
+    '''
+)
+
+
+@pytest.fixture
+def dip_model_file(tmp_path: Path) -> Path:
+    """The "dip" model written as a model file."""
+    path = tmp_path / "dip.py"
+    path.write_text(_DIP_MODEL)
+    return path

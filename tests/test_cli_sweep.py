@@ -6,7 +6,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import textwrap
 from pathlib import Path
 
 import matplotlib.image
@@ -49,37 +48,6 @@ HEADER = [
 ]
 #: A plot is "non-trivial" when it is a real image with visible content (pixel spread).
 MIN_PIXELS, MIN_PIXEL_STD = 200, 0.02
-
-# x' = a x + b(v) (u + w), b(v) = 0.1 + (v - 3)^2: on the grid {1, 5} the interpolated loop is
-# unstable at v = 3 (see tests/test_schedule.py), so the sweep must say NOT certified.
-DIP_MODEL = textwrap.dedent(
-    '''
-    """x' = a x + b(v) (u + w), b(v) = 0.1 + (v - 3)^2."""
-
-    from __future__ import annotations
-
-    from dataclasses import dataclass
-    from typing import Any
-
-    from qfi_opt.symbolic import Signal, parameter
-
-    NAME = "dip"
-    STATES = (Signal("x", "1", "state"),)
-    INPUTS = (Signal("u", "1", "control input"),)
-    DISTURBANCES = (Signal("w", "1", "input perturbation"),)
-    WEIGHTS = {"Q": [[1.0]], "R": [[1.0]]}
-
-
-    @dataclass(frozen=True)
-    class Parameters:
-        a: float = parameter(1.0, "1/s", "drift coefficient", source="test")
-        v: float = parameter(3.0, "1", "scheduling parameter", source="test", lower=0.0)
-
-
-    def f(x: Any, u: Any, w: Any, p: Parameters) -> Any:
-        return p.a * x[0] + (0.1 + (p.v - 3.0) ** 2) * (u[0] + w[0])
-    '''
-)
 
 
 def _sweep(out: Path, *extra: str, model: str = "four_wheel_steering", speeds: str = SPEEDS):
@@ -174,9 +142,8 @@ def test_sweep_writes_csv_json_and_plots(tmp_path, capsys, reference):
     assert gains.shape != bounds.shape or not np.array_equal(gains, bounds)
 
 
-def test_sweep_that_is_not_certified_says_so(tmp_path, capsys):
-    model = tmp_path / "dip.py"
-    model.write_text(DIP_MODEL)
+def test_sweep_that_is_not_certified_says_so(tmp_path, capsys, dip_model_file):
+    model = dip_model_file
     out = tmp_path / "sweep"
     assert _sweep(out, model=str(model), speeds="1:5:2") == NOT_CERTIFIED
     cap = capsys.readouterr()

@@ -97,6 +97,7 @@ def test_observer_lmi_scalar_closed_form():
     assert math.isclose(float(d.L[0, 0]), 0.7, rel_tol=LMI_RTOL)
     assert float(d.L[0, 0]) >= 0.7 * (1.0 - STRICT_RTOL)  # never less than asked
     assert [s.status for s in d.solver_stats] == ["Solved"]
+    assert d.solver_stats[0].iterations > 0  # what Clarabel reported, not a placeholder
 
 
 def test_observer_decay_defaults_to_the_state_loop_rate():

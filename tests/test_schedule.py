@@ -61,37 +61,8 @@ LYAP_SLACK = 1e-9
 
 
 # --- models -------------------------------------------------------------------------------------
-# x' = a x + b(v) (u + w), b(v) = 0.1 + (v - 3)^2. On the grid {1, 5}: b = 4.1 at both ends, so the
-# interpolated K is constant; at v = 3, b = 0.1 and a + b K > 0 (see test_dip_...).
-DIP_MODEL = textwrap.dedent(
-    '''
-    """x' = a x + b(v) (u + w), b(v) = 0.1 + (v - 3)^2: the input gain dips between grid points."""
-
-    from __future__ import annotations
-
-    from dataclasses import dataclass
-    from typing import Any
-
-    from qfi_opt.symbolic import Signal, parameter
-
-    NAME = "dip"
-    STATES = (Signal("x", "1", "state"),)
-    INPUTS = (Signal("u", "1", "control input"),)
-    DISTURBANCES = (Signal("w", "1", "input perturbation"),)
-    WEIGHTS = {"Q": [[1.0]], "R": [[1.0]]}
-
-
-    @dataclass(frozen=True)
-    class Parameters:
-        a: float = parameter(1.0, "1/s", "drift coefficient", source="test")
-        v: float = parameter(3.0, "1", "scheduling parameter", source="test", lower=0.0)
-
-
-    def f(x: Any, u: Any, w: Any, p: Parameters) -> Any:
-        b = 0.1 + (p.v - 3.0) ** 2
-        return p.a * x[0] + b * (u[0] + w[0])
-    '''
-)
+# The "dip" model (input gain dipping between grid points) is the fixture dip_model_file of
+# conftest.py.
 # x' = a x + u + (v - 3) w: matched everywhere, A + B K constant, but Bw changes sign at v = 3.
 BW_FLIP_MODEL = textwrap.dedent(
     '''
@@ -176,10 +147,8 @@ def sched(fws) -> Schedule:
 
 
 @pytest.fixture
-def dip(tmp_path):
-    path = tmp_path / "dip.py"
-    path.write_text(DIP_MODEL)
-    return load_model(path)
+def dip(dip_model_file):
+    return load_model(dip_model_file)
 
 
 @pytest.fixture

@@ -334,8 +334,8 @@ def test_exact_path_refuses_a_nonlinear_model_and_the_integrator_runs_it(cubic):
 
 
 # --- simulate_scheduled ---------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def braking(sched):
+def _brake(sched, **options):
+    """The braking manoeuvre (BRAKE) from rest in the gusty crosswind, with other options."""
     return simulate_scheduled(
         sched,
         speed=BRAKE,
@@ -344,7 +344,13 @@ def braking(sched):
         dt=DT,
         wind_speed=V_WIND,
         wind_profile=GUST,
+        **options,
     )
+
+
+@pytest.fixture(scope="module")
+def braking(sched):
+    return _brake(sched)
 
 
 def test_speed_profile_closed_form():
@@ -373,31 +379,13 @@ def test_braking_follows_the_profile_and_stays_certified(sched, braking):
     x_norm = np.linalg.norm(tr.x, axis=1)
     assert 0 < x_norm.max() <= tr.alpha * tv.bound_gain
     # ... and compensation helps (paper Fig. 5): the sideslip peak is below the LQR loop's
-    base = simulate_scheduled(
-        sched,
-        speed=BRAKE,
-        x0=[0.0, 0.0],
-        t_final=T_BRAKE,
-        dt=DT,
-        wind_speed=V_WIND,
-        wind_profile=GUST,
-        compensate=False,
-    )
+    base = _brake(sched, compensate=False)
     assert np.abs(tr.x[:, 0]).max() < np.abs(base.x[:, 0]).max()
     assert not base.check(sched)["ok"]
 
 
 def test_without_rate_correction_the_certificate_does_not_apply(sched, braking):
-    tr = simulate_scheduled(
-        sched,
-        speed=BRAKE,
-        x0=[0.0, 0.0],
-        t_final=T_BRAKE,
-        dt=DT,
-        wind_speed=V_WIND,
-        wind_profile=GUST,
-        rate_correction=False,
-    )
+    tr = _brake(sched, rate_correction=False)
     assert not tr.rate_correction
     check = tr.check(sched)
     assert not check["ok"]
@@ -460,20 +448,7 @@ def _scheduled_reference(sched, rate_correction: bool) -> tuple[np.ndarray, np.n
 @pytest.mark.parametrize("rate_correction", [True, False])
 def test_scheduled_simulation_against_scipy_reference(sched, braking, rate_correction):
     x, w_hat = _scheduled_reference(sched, rate_correction)
-    tr = (
-        braking
-        if rate_correction
-        else simulate_scheduled(
-            sched,
-            speed=BRAKE,
-            x0=[0.0, 0.0],
-            t_final=T_BRAKE,
-            dt=DT,
-            wind_speed=V_WIND,
-            wind_profile=GUST,
-            rate_correction=False,
-        )
-    )
+    tr = braking if rate_correction else _brake(sched, rate_correction=False)
     assert _rel(tr.x, x) <= SCIPY_RTOL
     assert _rel(tr.w_hat, w_hat) <= SCIPY_RTOL
     # the reference has teeth: the other observer is far outside the tolerance
