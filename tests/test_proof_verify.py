@@ -603,3 +603,33 @@ def test_the_zero_matrix_has_a_lower_bound():
     for n in (1, 3):
         lo = float(min_eig_lower(np.zeros((n, n))))
         assert math.isfinite(lo) and lo <= 0.0
+
+
+def test_a_zero_pivot_is_not_a_positive_pivot():
+    # singular positive semidefinite matrices whose float Cholesky meets an exact zero pivot
+    # (1 - 1 = 0, 1 - 0.5^2 * 4 = 0): the factorisation has not proven lambda_min > 0
+    for T in ([[1.0, 1.0], [1.0, 1.0]], [[4.0, 2.0], [2.0, 1.0]], [[0.0]]):
+        T = np.array(T)
+        assert not is_pd_exact(frac(T))
+        assert not bool(verify._cholesky_succeeds(T))
+        assert not bool(verify._cholesky_succeeds(T[None, None]).any())
+    assert bool(verify._cholesky_succeeds(np.array([[1.0, 1.0], [1.0, 1.0 + 2**-52]])))
+
+
+def test_stacks_of_any_depth_check_every_row_and_column():
+    # (2, 2, 3, 3): the documented stack shape (..., n, n), with the matrices' size (3) unlike
+    # the stack's (2); a matrix whose leading 2 x 2 block is positive definite but which is
+    # indefinite (the last pivot 1 - 2 < 0) must be refused at its own place in the stack
+    rng = np.random.default_rng(11)
+    good = random_symmetric(rng, [1.0, 2.0, 3.0])
+    bad = np.array([[1.0, 0.0, 1.0], [0.0, 1.0, 1.0], [1.0, 1.0, 1.0]])
+    assert is_pd_exact(frac(bad[:2, :2])) and not is_pd_exact(frac(bad))
+    stack = np.stack([np.stack([good, bad]), np.stack([bad, 2 * good])])
+    np.testing.assert_array_equal(is_positive_definite(stack), [[True, False], [False, True]])
+    np.testing.assert_array_equal(verify._cholesky_succeeds(stack), [[True, False], [False, True]])
+    lo = min_eig_lower(stack)
+    assert lo.shape == (2, 2)
+    for i, j in np.ndindex(2, 2):
+        assert lo[i, j] == min_eig_lower(stack[i, j])
+        assert is_pd_exact(shifted(frac(stack[i, j]), Fraction(float(lo[i, j]))))
+    assert lo[0, 1] < 0 and lo[1, 0] < 0
