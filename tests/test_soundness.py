@@ -103,9 +103,10 @@ def check_decay(bound: qfi_opt.DecayBound, F: np.ndarray) -> None:
 def test_every_certified_bound_dominates_the_reachable_worst_case(plant):
     d = design(plant, Q=np.eye(plant.n), R=np.eye(plant.m))
     c = certify(d, alpha=ALPHA, tight=True)
-    if not c.verified:  # an honest refusal; what it does claim must still hold
-        assert c.error_bound == math.inf
-        return
+    # the right outcome is a certificate: the pair is stabilizable with a margin, Bw is matched
+    # and of full rank, so the design's loops are Hurwitz and their decay LMIs feasible (a
+    # refusal here is a false one: 0 of 35 such plants drawn outside hypothesis were refused)
+    assert c.verified, c.notes
     F = -d.L @ plant.Bw
     check_decay(c.observer, F)
     check_decay(c.closed_loop, plant.A + plant.B @ d.K)

@@ -126,8 +126,9 @@ def test_4ws_state_worst_case_reaches_the_reachable_set(v):
 def _sound(plant: qfi_opt.LinearPlant) -> None:
     d = design(plant, Q=np.eye(plant.n), R=np.eye(plant.m))
     c = certify(d, alpha=ALPHA, tight=True)
-    if not c.verified:
-        return
+    # the plants (conftest.matched_plants) are stabilizable with a margin and matched: they
+    # must certify (a refusal would be a false one)
+    assert c.verified, c.notes
     T = min(40.0 / abs(c.beta), 30.0)
     dt = T / 1000
     for target, bound in (("error", c.error_bound), ("state", c.state_bound)):
