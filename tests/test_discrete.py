@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 import scipy.linalg
-from hypothesis import assume, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import qfi_opt
@@ -205,7 +205,9 @@ def test_random_plants_certificate_holds(matched_plants, data):
     h = data.draw(st.floats(0.02, 0.3)) / fastest
     dd = discretize(d, dt=h)
     c = certify(dd, alpha=1.0, w_max=1.0)
-    assume(c.verified)
+    # h <= 0.3 / |fastest eigenvalue| keeps the sampled loops contractive: the right outcome is
+    # a certificate (a refusal would be a false one)
+    assert c.verified, c.notes
     # ||Phi^k|| <= M rho^k for the float Phi
     Pk = np.eye(plant.nw)
     for k in range(60):
