@@ -633,3 +633,25 @@ def test_stacks_of_any_depth_check_every_row_and_column():
         assert lo[i, j] == min_eig_lower(stack[i, j])
         assert is_pd_exact(shifted(frac(stack[i, j]), Fraction(float(lo[i, j]))))
     assert lo[0, 1] < 0 and lo[1, 0] < 0
+
+
+def test_the_weyl_radius_of_a_rank_one_box_covers_the_lost_squares():
+    # rad = v v' with v = (1 x 8, s x 120), s^2 = 0.99 u: in numpy's pairwise sum each of the
+    # 8 accumulators of a 128-block holds a 1 in the first 8 rows, and every s^2 added to it is
+    # lost, so the float Frobenius norm falls ~8.8 u below lambda_max(rad) (X = rad is in the
+    # box; for a rank-one matrix the Frobenius and spectral norms agree): the radius's inflation
+    # (n^2 + 8 roundings) must cover that, a fixed few roundings do not
+    n, b = 128, 8
+    s = math.sqrt(0.99 * U)
+    v = np.full(n, s)
+    v[:b] = 1.0
+    rad = np.outer(v, v)
+    _, r = verify._split(Enclosure(np.zeros((n, n)), rad))
+    vf = [Fraction(float(x)) for x in v]
+    R = frac(rad)
+    rayleigh = sum(vf[i] * sum(R[i][j] * vf[j] for j in range(n)) for i in range(n)) / sum(
+        x * x for x in vf
+    )  # <= lambda_max(rad)
+    raw = Fraction(float(np.sqrt(np.square(rad).sum())))
+    assert raw < rayleigh * (1 - 4 * Fraction(U))  # the case occurs: more than 4 u is lost
+    assert Fraction(float(r)) >= rayleigh
