@@ -21,6 +21,8 @@ Usage (from the repository root)::
     python benchmarks/mutation.py verify certify     # some targets
     python benchmarks/mutation.py --constants-only interval
     python benchmarks/mutation.py --list             # the targets and their tests
+    python benchmarks/mutation.py certify --mutants 'qfi_opt.certify.x_verify_decay*'
+                                                     # some of a target's mutants (mutmut names)
 
 Runs under ``nice`` with one mutant at a time (the machine is shared).
 """
@@ -180,6 +182,7 @@ def mutmut_config(target: Target) -> str:
         f"only_mutate = {_toml_list(target.sources)}\n"
         f"pytest_add_cli_args_test_selection = {_toml_list(target.tests)}\n"
         'pytest_add_cli_args = ["-p", "no:cacheprovider", "-q", "-x"]\n'
+        "timeout_multiplier = 30.0\n"
     )
 
 
@@ -187,12 +190,13 @@ def nice(cmd: list[str]) -> list[str]:
     return ["nice", "-n", "19", *cmd] if shutil.which("nice") else cmd
 
 
-def run_mutmut(name: str, target: Target, work: Path) -> list[str]:
-    """Run mutmut on the target; return the survivors' names."""
+def run_mutmut(name: str, target: Target, work: Path, only: list[str] | None = None) -> list[str]:
+    """Run mutmut on the target (``only``: just the mutants matching these names); return the
+    survivors' names."""
     pyproject = work / "pyproject.toml"
     text = pyproject.read_text().split("\n[tool.mutmut]\n")[0]
     pyproject.write_text(text + mutmut_config(target))
-    patterns = list(target.mutants)
+    patterns = list(only or target.mutants)
     t0 = time.perf_counter()
     log = work / "mutmut.log"
     with log.open("w") as out:
@@ -320,6 +324,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--constants-only", action="store_true")
     ap.add_argument("--mutmut-only", action="store_true")
     ap.add_argument("--list", action="store_true")
+    ap.add_argument(
+        "--mutants", nargs="+", metavar="PATTERN", help="only these mutants (mutmut's names)"
+    )
     args = ap.parse_args(argv)
     if args.list:
         for name, t in TARGETS.items():
@@ -339,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
         copy_repo(work)
         report = []
         if not args.constants_only:
-            for mutant in run_mutmut(name, target, work):
+            for mutant in run_mutmut(name, target, work, args.mutants):
                 report.append(f"{mutant}\n{describe(work, mutant)}")
         if not args.mutmut_only:
             report += [f"constant {label}" for label in run_constants(name, target, work)]
