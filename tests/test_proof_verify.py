@@ -655,3 +655,24 @@ def test_the_weyl_radius_of_a_rank_one_box_covers_the_lost_squares():
     raw = Fraction(float(np.sqrt(np.square(rad).sum())))
     assert raw < rayleigh * (1 - 4 * Fraction(U))  # the case occurs: more than 4 u is lost
     assert Fraction(float(r)) >= rayleigh
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+@pytest.mark.parametrize("R", [1e3, 1e10, 3.0e15])
+def test_a_radius_that_dwarfs_the_midpoint_is_never_deflated(n, R):
+    # S = {X: |X - I| <= R e1 e1'}: lambda_min over S is exactly 1 - R (X = I - R e1 e1'). A
+    # Weyl radius shrunk by a few ulps of R (an inflation with fewer roundings than the
+    # Frobenius sum has, or a negative count) would claim lambda_min > margin for margins up
+    # to ~u R above 1 - R, far beyond the Cholesky shift's slack (~u |sigma|, sigma ~ 1 here)
+    rad = np.zeros((n, n))
+    rad[0, 0] = R
+    S = Enclosure(np.eye(n), rad)
+    truth = 1 - Fraction(R)
+    claims = 0
+    for margin in ulp_window(1.0 - R, 16, step=1):
+        if bool(is_positive_definite(S, margin)):
+            claims += 1
+            assert truth > Fraction(margin), (margin, float(truth))
+    assert bool(is_positive_definite(S, (1.0 - R) - 64 * U * R))  # no false refusal
+    lo = Fraction(float(min_eig_lower(S)))
+    assert lo < truth
