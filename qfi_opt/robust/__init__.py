@@ -5,26 +5,29 @@ box of uncertain parameters (mass, yaw inertia, cornering stiffnesses, ...).
 K(v), L(v) from the nominal A0(v), B0(v), Bw0(v), and Kw0(v) = -B0(v)^+ Bw0(v), so that
 B0 Kw0 + Bw0 = 0 (Theorem 2 (2)). The observer (2) is built on the nominal model too:
 p' = -L Bw0 (p + L x) - L (A0 x + B0 u), w_hat = p + L x, with the law (3)
-u = K x + Kw0 w_hat. The true car is x' = A x + B u + Bw w (eq. (1)) with A, B, Bw at
+u = K x + Kw w_hat (Kw the deployed disturbance gain, within ``KW_RTOL`` of Kw0). The true car is x' = A x + B u + Bw w (eq. (1)) with A, B, Bw at
 (v, theta); dA = A - A0, dB = B - B0, dBw = Bw - Bw0. With e = w_hat - w (eq. (4)),
-u = K x + Kw0 (w + e) and
+u = K x + Kw (w + e) and
 
     w_hat' = p' + L x' = -L Bw0 w_hat - L (A0 x + B0 u) + L (A x + B u + Bw w)
            = -L Bw0 (e + w) + L (dA x + dB u + Bw w),
 
 so, substituting u,
 
-    x' = (A + B K) x + B Kw0 e + (B Kw0 + Bw) w,
-    e' = -L Bw0 e + L (dA + dB K) x + L dB Kw0 e + L (dB Kw0 + dBw) w - dw/dt,
+    x' = (A + B K) x + B Kw e + (B Kw + Bw) w,
+    e' = -L Bw0 e + L (dA + dB K) x + L dB Kw e + L (dB Kw + dBw) w - dw/dt:
 
-(B Kw0 + Bw = dB Kw0 + dBw since B0 Kw0 = -Bw0): z = [x; e] obeys
+z = [x; e] obeys
 
-    z' = F z + G1 w + G2 dw/dt,   F = [[A + B K, B Kw0], [L (dA + dB K), -L Bw0 + L dB Kw0]],
-    G1 = [D; L D], D = B Kw0 + Bw,  G2 = [0; -I].
+    z' = F z + G1 w + G2 dw/dt,   F = [[A + B K, B Kw], [L (dA + dB K), -L Bw0 + L dB Kw]],
+    G1 = [D; L (dB Kw + dBw)], D = B Kw + Bw,  G2 = [0; -I].
+
+(The error row's w term is not L D: D - (dB Kw + dBw) = B0 Kw + Bw0, which is 0 for the exact
+Kw0 of a matched disturbance only, not for the deployed Kw.)
 
 This replaces eq. (5) and eq. (15): the error no longer decouples from x, and w itself (not only
-dw/dt) drives the loop through the mismatch D. At the nominal car dA = dB = dBw = 0, so G1 = 0
-and F is the matrix of eq. (15); the certificate below then reduces to that of
+dw/dt) drives the loop through the mismatch D. At the nominal car dA = dB = dBw = 0, so
+G1 = [B0 Kw + Bw0; 0] (0 up to the deployed Kw's allowance) and F is the matrix of eq. (15); the certificate below then reduces to that of
 :mod:`qfi_opt.certify` (the error bound alpha M / |beta| of eq. (9), the cascade and ellipsoid
 state bounds). (x, w_hat) = T (x, p) with T = [[I, 0], [L, I]] is a change of coordinates, so F
 Hurwitz is the exponential stability of the true closed loop of plant and observer states

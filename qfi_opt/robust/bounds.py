@@ -8,9 +8,9 @@ Three routes, each giving both bounds; the certificate takes the smallest proven
 * ``cascade``: the paper's route (proof of Corollary 2) closed by a small-gain step. With
   g0 = M0 / |beta0| of A + B K (the x block F_xx) and ge = Me / |beta_e| of the error block
   F_ee, limsup ||x|| = X and limsup ||e|| = E (finite: F is Hurwitz) satisfy
-  X <= g0 (||F_xe|| E + ||D|| w_max) and E <= ge (||F_ex|| X + ||L D|| w_max + alpha); when
-  b d < 1 (b = g0 ||F_xe||, d = ge ||F_ex||) they give X <= (a_x + b a_e) / (1 - b d) and
-  E <= (a_e + d a_x) / (1 - b d). At the nominal car F_ex = 0 and D = 0: E = alpha Me / |beta_e|
+  X <= g0 (||F_xe|| E + ||D|| w_max) and E <= ge (||F_ex|| X + ||G1_e|| w_max + alpha)
+  (G1_e = L (dB Kw + dBw), the error rows of G1); when b d < 1 (b = g0 ||F_xe||,
+  d = ge ||F_ex||) they give X <= (a_x + b a_e) / (1 - b d) and E <= (a_e + d a_x) / (1 - b d). At the nominal car F_ex = 0 and D = 0: E = alpha Me / |beta_e|
   (Theorem 1, eq. (9)) and X = g0 ||B Kw|| E (the cascade bound of :mod:`qfi_opt.certify`).
 * ``ellipsoid``: an invariant ellipsoid with two bounded inputs (S-procedure). With
   d1 = w / w_max, d2 = dw/dt / alpha (||d_i|| <= 1), mu1 = s lam, mu2 = (1 - s) lam, Q > 0 and

@@ -8,7 +8,9 @@ q holds, in order, the coordinates the enclosures vary over,
 * eps (m nw): the deployed Kw = Kw0 + eps ||Kw0||_F, |eps| <= KW_RTOL,
 
 and then the exact data of the grid interval (v0, v1, K0, K1, L0, L1; vectors column-major).
-The outputs are F and G1 of z' = F z + G1 w + G2 dw/dt (see :mod:`qfi_opt.robust`).
+The outputs are F and G1 of z' = F z + G1 w + G2 dw/dt (see :mod:`qfi_opt.robust`), with
+G1 = [B Kw + Bw; L (dB Kw + dBw)] exactly for the deployed Kw (not L (B Kw + Bw) in the error
+row: the two differ by L (B0 Kw + Bw0), which the deployed Kw does not make 0).
 
 Functions are built from the model's name or file path and cached per process
 (:func:`functions`), so that a worker given a :class:`~qfi_opt.robust.problem.RobustProblem`
@@ -117,9 +119,11 @@ def _parameters(
 def closed_loop_sx(model: SymbolicPlant, parameter: str, names: Sequence[str]) -> ca.Function:
     """F(q) and G1(q) (column-major, dense) of the true car under the nominal controller.
 
-    F = [[A + B K, B Kw], [L (dA + dB K), -L Bw0 + L dB Kw]], G1 = [D; L D], D = B Kw + Bw,
-    with A, B, Bw at (v, theta), A0, B0, Bw0 at (v, nominal), dA = A - A0, dB = B - B0, and the
-    deployed gains K, L (interpolated, plus the rounding coordinates) and Kw.
+    F = [[A + B K, B Kw], [L (dA + dB K), -L Bw0 + L dB Kw]], G1 = [D; L (dB Kw + dBw)],
+    D = B Kw + Bw, with A, B, Bw at (v, theta), A0, B0, Bw0 at (v, nominal), dA = A - A0,
+    dB = B - B0, dBw = Bw - Bw0, and the deployed gains K, L (interpolated, plus the rounding
+    coordinates) and Kw. The error row's w term is L (dB Kw + dBw), not L D: the observer (2)
+    subtracts the nominal L (B0 u + Bw0 w_hat), and B0 Kw + Bw0 is not 0 for the deployed Kw.
     """
     n, m, nw = model.n, model.m, model.nw
     if m > MAX_INPUTS:
@@ -143,7 +147,7 @@ def closed_loop_sx(model: SymbolicPlant, parameter: str, names: Sequence[str]) -
     _, A0, B0, Bw0 = model.jacobians(_parameters(model, parameter, names, v, None))
     Kw0 = -ca.mtimes(_pinv(B0), Bw0)
     Kw = Kw0 + block("eps", m, nw) * ca.norm_fro(Kw0)
-    dA, dB = A - A0, B - B0
+    dA, dB, dBw = A - A0, B - B0, Bw - Bw0
     F = ca.blockcat(
         [
             [A + ca.mtimes(B, K), ca.mtimes(B, Kw)],
@@ -154,7 +158,7 @@ def closed_loop_sx(model: SymbolicPlant, parameter: str, names: Sequence[str]) -
         ]
     )
     D = ca.mtimes(B, Kw) + Bw
-    G1 = ca.vertcat(D, ca.mtimes(L, D))
+    G1 = ca.vertcat(D, ca.mtimes(L, ca.mtimes(dB, Kw) + dBw))
     return ca.Function(
         "robust_closed_loop", [q], [ca.densify(ca.vec(F)), ca.densify(ca.vec(G1))], {"cse": True}
     )

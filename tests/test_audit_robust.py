@@ -1,0 +1,117 @@
+"""Soundness audit of the robust certificate over a box of cars (qfi_opt.robust).
+
+Each test of the first part builds a case where a matrix, a figure or a claim of the robust code
+was false, and checks the truth independently: the closed loop of the true car under the
+nominal observer (2) and law (3) built here as a CasADi right-hand side in the plant and
+observer states (x, p) and differentiated by CasADi, eigenvalues of sampled cars, and the
+steady states of sampled cars under admissible disturbances. The second part guards what was
+checked and found sound.
+
+Holes found (each fixed, the test failing before the fix):
+
+* the observer rows of the true closed loop: the error's w term was L D = L (B Kw + Bw), but the
+  observer (2) subtracts the nominal L (B0 u + Bw0 w_hat) only, so the term is
+  L (dB Kw + dBw); the two differ by L (B0 Kw + Bw0), which is not 0 for the deployed Kw
+  (within KW_RTOL of -B0^+ Bw0) nor for a disturbance matched only to MATCH_RTOL.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from qfi_opt import Schedule, load_model, schedule
+from qfi_opt.robust import RobustOptions, check_uncertain, robust_problem
+from qfi_opt.robust.cells import _q_boxes
+from qfi_opt.robust.closed_loop import functions
+
+GRID = np.array([20.0, 25.0, 30.0])
+#: F and G1 against CasADi's Jacobian of the (x, p) loop: sums of a few products of entries of
+#: size ~10^2 (a few ulps of that).
+JAC_RTOL = 1e-11
+#: The deployed Kw's offset in the derivation test: far beyond KW_RTOL, so that a term in
+#: B0 Kw + Bw0 is seen (the closed loop is an algebraic identity in Kw).
+EPS = 1e-3
+
+
+@pytest.fixture(scope="module")
+def nominal() -> Schedule:
+    return schedule(load_model("four_wheel_steering"), "v", GRID, depth=1)
+
+
+def _problem(s: Schedule, uncertain: dict[str, tuple[float, float]], **opts: float):  # type: ignore[no-untyped-def]
+    box = check_uncertain(s.model, s.parameter, uncertain)
+    pts = s.points
+    return robust_problem(
+        s.model,
+        s.parameter,
+        s.grid,
+        (s.K, s.L),
+        (pts.closed_loop.P, pts.observer.P),
+        box,
+        RobustOptions(**opts),  # type: ignore[arg-type]
+    )
+
+
+def _xp_jacobian(
+    s: Schedule, point: dict[str, float], Kw: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """CasADi's Jacobians of the right-hand side of the true car (the model's own f at
+    ``point``) with the observer (2) built on the nominal model and the law (3) with the
+    deployed K, L and the given Kw: d(x', p')/d(x, p) and d(x', p')/dw at the origin."""
+    model = s.model
+    v = point[s.parameter]
+    A0, B0, Bw0 = (M[0] for M in model.linearize_many(**{s.parameter: v}))
+    K, _, L = s.gains_at(v)
+    n, nw = model.n, model.nw
+    x, p, w = ca.SX.sym("x", n), ca.SX.sym("p", nw), ca.SX.sym("w", nw)
+    w_hat = p + ca.mtimes(ca.DM(L), x)
+    u = ca.mtimes(ca.DM(K), x) + ca.mtimes(ca.DM(Kw), w_hat)
+    values = model.resolve(**point)
+    xdot = model.f(x, u, w, ca.DM(model.parameter_vector(values)))
+    pdot = -ca.mtimes(ca.DM(L @ Bw0), w_hat) - ca.mtimes(
+        ca.DM(L), ca.mtimes(ca.DM(A0), x) + ca.mtimes(ca.DM(B0), u)
+    )
+    rhs = ca.vertcat(xdot, pdot)
+    zp = ca.vertcat(x, p)
+    jac = ca.Function("j", [zp, w], [ca.jacobian(rhs, zp), ca.jacobian(rhs, w)])
+    Axp, Bxp = jac(np.zeros(n + nw), np.zeros(nw))
+    return np.array(Axp), np.array(Bxp)
+
+
+# --- holes found ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("seed", range(4))
+def test_closed_loop_is_the_jacobian_of_the_simulated_loop(nominal: Schedule, seed: int) -> None:
+    """F and G1 of robust/closed_loop.py, at random off-nominal cars and a deployed Kw off its
+    exact value, are T A_xp T^-1 and F [0; I] + T B_xp of CasADi's Jacobian of the simulated
+    loop (T = [[I, 0], [L, I]], z = [x; w_hat - w] = T (x, p) - [0; w]).
+
+    Before the fix the error row of G1 was L (B Kw + Bw): off by L (B0 Kw + Bw0)."""
+    rng = np.random.default_rng(seed)
+    names = ("m", "kf", "Iz", "kr")
+    ranges = {"m": (900, 2500), "kf": (2e4, 1e5), "Iz": (4e3, 8e3), "kr": (3e4, 8e4)}
+    prob = _problem(nominal, ranges)
+    fns = functions(prob)
+    lay = fns.layout
+    lo = np.array([20.0] + [ranges[k][0] for k in names])
+    hi = np.array([30.0] + [ranges[k][1] for k in names])
+    pt = rng.uniform(lo, hi)
+    seg = np.array([int(pt[0] >= 25.0)])
+    q, _ = _q_boxes(prob, fns, seg, pt[None], pt[None], exact=True)
+    eps = rng.uniform(-EPS, EPS, (lay.m, lay.nw))
+    q[0, lay.slice("eps")] = eps.T.ravel()  # column-major, as the layout reads it
+    F, G1 = (np.array(o) for o in fns.box.fun(q[0]))
+    nz = lay.nz
+    F, G1 = F.reshape(nz, nz, order="F"), G1.reshape(nz, lay.nw, order="F")
+    point = dict(zip(("v", *names), map(float, pt), strict=True))
+    _, Kw0, L = nominal.gains_at(point["v"])
+    Kw = Kw0 + eps * np.linalg.norm(Kw0)
+    Axp, Bxp = _xp_jacobian(nominal, point, Kw)
+    n = lay.n
+    T = np.block([[np.eye(n), np.zeros((n, lay.nw))], [L, np.eye(lay.nw)]])
+    F_ref = T @ Axp @ np.linalg.inv(T)
+    G1_ref = F_ref[:, n:] + T @ Bxp
+    tol = JAC_RTOL * np.abs(F_ref).max()
+    np.testing.assert_allclose(F, F_ref, rtol=0, atol=tol)
+    np.testing.assert_allclose(G1, G1_ref, rtol=0, atol=tol)
