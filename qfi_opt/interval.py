@@ -479,7 +479,8 @@ class BoxFunction:
                 terms = np.where(r[:, None, :] > 0, S * r[:, None, :], 0.0)
                 extra = terms.sum(axis=2) * (1.0 + (nv + 2) * 2.0 * _U) + _ABS
             ok = usable[:, None] & np.isfinite(extra)
-            m_lo, m_hi = _out(c_lo - extra, c_hi + extra)
+            with np.errstate(invalid="ignore", over="ignore"):
+                m_lo, m_hi = _out(c_lo - extra, c_hi + extra)
             outputs.append(
                 (
                     np.where(ok, np.maximum(m_lo, n_lo), n_lo),

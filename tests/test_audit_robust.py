@@ -12,17 +12,22 @@ Holes found (each fixed, the test failing before the fix):
 * the observer rows of the true closed loop: the error's w term was L D = L (B Kw + Bw), but the
   observer (2) subtracts the nominal L (B0 u + Bw0 w_hat) only, so the term is
   L (dB Kw + dBw); the two differ by L (B0 Kw + Bw0), which is not 0 for the deployed Kw
-  (within KW_RTOL of -B0^+ Bw0) nor for a disturbance matched only to MATCH_RTOL.
+  (within KW_RTOL of -B0^+ Bw0) nor for a disturbance matched only to MATCH_RTOL;
+* a finite, admissible box whose enclosure overflows (Iz down to 1e-320) crashed certify_cells
+  with LinAlgError (LAPACK on the overflowed hull) instead of "not proven"; a NaN nominal value
+  was refused as "outside its uncertain range" instead of as not finite.
 """
 
 from __future__ import annotations
+
+import math
 
 import casadi as ca
 import numpy as np
 import pytest
 
-from qfi_opt import Schedule, load_model, schedule
-from qfi_opt.robust import RobustOptions, check_uncertain, robust_problem
+from qfi_opt import InputError, Schedule, load_model, schedule
+from qfi_opt.robust import Cell, RobustOptions, certify_cells, check_uncertain, robust_problem
 from qfi_opt.robust.cells import _q_boxes
 from qfi_opt.robust.closed_loop import functions
 
@@ -115,3 +120,59 @@ def test_closed_loop_is_the_jacobian_of_the_simulated_loop(nominal: Schedule, se
     tol = JAC_RTOL * np.abs(F_ref).max()
     np.testing.assert_allclose(F, F_ref, rtol=0, atol=tol)
     np.testing.assert_allclose(G1, G1_ref, rtol=0, atol=tol)
+
+
+def test_a_box_whose_enclosure_overflows_is_not_proven_not_a_crash(nominal: Schedule) -> None:
+    """Iz down to 1e-320 (finite, admissible): 1 / Iz overflows, the enclosures are [-inf, inf]
+    and huge. Before the fix the elementwise decay check ran LAPACK on them and certify_cells
+    raised LinAlgError; now the cell is simply not certified (and no car is named)."""
+    prob = _problem(nominal, {"Iz": (1e-320, 6000.0)}, alpha=0.1, w_max=1e-3, depth=2)
+    (res,) = certify_cells(prob, [Cell(20.0, 25.0, np.array([1e-320]), np.array([6000.0]))])
+    assert not res.verified and res.status == "not proven"
+    assert math.isinf(res.state_bound) and math.isinf(res.error_bound)
+
+
+@pytest.mark.parametrize(
+    "box",
+    [{"m": (1500.0, 1.7e308)}, {"m": (1e-300, 1e300)}, {"kf": (64000.0, 1e308)}],
+)
+def test_huge_boxes_are_never_certified(nominal: Schedule, box: dict[str, tuple[float, float]]) -> None:
+    """Finite boxes near the end of the float range (midpoints that would overflow as
+    (lo + hi) / 2): never certified; a car they name lies inside the box and is unstable."""
+    prob = _problem(nominal, box, alpha=0.1, w_max=1e-3, depth=2)
+    (name,) = box
+    lo, hi = (np.array([x]) for x in box[name])
+    (res,) = certify_cells(prob, [Cell(20.0, 25.0, lo, hi)])
+    assert not res.verified
+    if res.car is not None:
+        assert np.all(np.isfinite(res.car))
+        assert lo[0] <= res.car[1] <= hi[0] and 20.0 <= res.car[0] <= 25.0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"uncertain": {"m": (math.nan, 1800.0)}}, "not finite"),
+        ({"uncertain": {"m": (1300.0, math.inf)}}, "not finite"),
+        ({"uncertain": {"m": (1300.0, 1800.0)}, "nominal": {"m": math.nan}}, "not finite"),
+        ({"uncertain": {"m": (1300.0, 1800.0)}, "w_max": math.inf}, "w_max"),
+        ({"uncertain": {"m": (1300.0, 1800.0)}, "w_max": math.nan}, "w_max"),
+    ],
+)
+def test_non_finite_input_is_refused_before_any_work(
+    kwargs: dict[str, object], message: str
+) -> None:
+    """Before the fix a NaN nominal value was refused as 'outside its uncertain range'."""
+    with pytest.raises(InputError, match=message):
+        schedule(load_model("four_wheel_steering"), "v", GRID, alpha=0.1, **kwargs)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("lo", "hi", "v"),
+    [([1400.0], [math.inf], (20.0, 25.0)), ([math.nan], [1600.0], (20.0, 25.0)),
+     ([1400.0], [1600.0], (20.0, math.inf)), ([1400.0], [1600.0], (math.nan, 25.0))],
+)  # fmt: skip
+def test_non_finite_cells_are_refused(nominal: Schedule, lo: list[float], hi: list[float], v: tuple[float, float]) -> None:
+    prob = _problem(nominal, {"m": (1400.0, 1600.0)})
+    with pytest.raises(InputError):
+        certify_cells(prob, [Cell(v[0], v[1], np.array(lo), np.array(hi))])

@@ -160,7 +160,38 @@ def verify_decay_family(fam: Family, P: Array, method: str = "") -> DecayBounds:
         verified,
         (method,) * N,
     )
-    return structured.better(verify_decay(fam.hull, P, method))
+    return structured.better(_hull_decay(fam.hull, P, method))
+
+
+#: Entries up to which the elementwise check of a hull is run: beyond, products of its entries
+#: and P's may overflow (LAPACK then fails on inf or nan); such pieces are not proven by it.
+_HULL_MAX = 1e100
+
+
+def _hull_decay(hull: Enclosure, P: Array, method: str) -> DecayBounds:
+    """:func:`qfi_opt.certify.verify_decay` of the hull on the pieces where it and P are
+    finite and of moderate size; unverified (M = inf) on the others (an enclosure that overflowed
+    proves nothing)."""
+    with np.errstate(all="ignore"):
+        size = np.maximum(
+            (np.abs(hull.mid) + hull.rad).max(axis=(1, 2)), np.abs(P).max(axis=(1, 2))
+        )
+    ok = np.isfinite(size) & (size < _HULL_MAX)
+    N = P.shape[0]
+    none = DecayBounds(
+        np.full(N, np.inf),
+        np.full(N, np.inf),
+        np.where(np.isfinite(P), P, 0.0),
+        np.full(N, -np.inf),
+        np.zeros(N),
+        np.zeros(N, dtype=bool),
+        (method,) * N,
+    )
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return none
+    sub = Enclosure(hull.mid[idx], hull.rad[idx])
+    return none.merge(idx, verify_decay(sub, P[idx], method))
 
 
 def best_decay(fam: Family, candidates: Sequence[Array]) -> DecayBounds:

@@ -271,7 +271,7 @@ def _split_dims(
 def _bisect(p: _Pieces, dim: NDArray[np.intp]) -> _Pieces:
     """Each piece as its two halves along ``dim``, in order (both inherit its figures)."""
     rows = np.arange(dim.size)
-    mid = 0.5 * (p.lo[rows, dim] + p.hi[rows, dim])
+    mid = 0.5 * p.lo[rows, dim] + 0.5 * p.hi[rows, dim]  # no overflow; inside [lo, hi]
     left_hi, right_lo = p.hi.copy(), p.lo.copy()
     left_hi[rows, dim], right_lo[rows, dim] = mid, mid
     lo = np.stack([p.lo, right_lo], axis=1).reshape(-1, p.lo.shape[1])
@@ -292,7 +292,7 @@ def _corners(lo: Array, hi: Array) -> tuple[NDArray[np.intp], Array]:
     k = min(d1, _MAX_CORNER_DIMS)
     owner, pts = [], []
     for j in range(lo.shape[0]):
-        c = 0.5 * (lo[j] + hi[j])
+        c = 0.5 * lo[j] + 0.5 * hi[j]
         pts.append(c)
         owner.append(j)
         dims = np.argsort(-(hi[j] - lo[j]), kind="stable")[:k]
@@ -488,7 +488,7 @@ def _failures(
     else:
         owner, pts = _corners(failing.lo[final], failing.hi[final])
         owner = np.flatnonzero(final)[owner]
-        centres = 0.5 * (failing.lo[~final] + failing.hi[~final])
+        centres = 0.5 * failing.lo[~final] + 0.5 * failing.hi[~final]
         owner = np.concatenate([owner, np.flatnonzero(~final)])
         pts = np.concatenate([pts, centres]) if pts.size else centres
     worst = _check_points(problem, failing, seg_of_cell, owner, pts, tallies)

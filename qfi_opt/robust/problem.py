@@ -128,6 +128,8 @@ def check_uncertain(
             value = float(value)
         except (TypeError, ValueError):
             raise InputError(f"nominal {name} must be a number; got {value!r}") from None
+        if not math.isfinite(value):
+            raise InputError(f"nominal {name} = {value:g} is not finite; give a finite value")
         if not a <= value <= b:
             raise InputError(
                 f"the nominal {name} = {value:g} is outside its uncertain range [{a:g}, {b:g}]; "
