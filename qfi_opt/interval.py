@@ -376,6 +376,18 @@ def _check_sx_vector(fun: ca.Function) -> int:
     return int(fun.nnz_in(0))
 
 
+def _intersect_slopes(
+    j_lo: Array, j_hi: Array, second: tuple[Array, Array], cols: list[int]
+) -> tuple[Array, Array]:
+    """The first-order slopes (K, nnz, nv) intersected, in columns ``cols``, with the
+    second-order ones (K, nnz, len(cols)): both enclose the same mean-value slope."""
+    s_lo, s_hi = second
+    j_lo, j_hi = j_lo.copy(), j_hi.copy()
+    j_lo[:, :, cols] = np.maximum(j_lo[:, :, cols], s_lo)
+    j_hi[:, :, cols] = np.minimum(j_hi[:, :, cols], s_hi)
+    return j_lo, j_hi
+
+
 @dataclass(frozen=True)
 class BoxEnclosure:
     """Enclosures of a box function's outputs on K boxes.
@@ -417,7 +429,11 @@ class BoxFunction:
 
     fun: ca.Function
     vary: tuple[int, ...] | None = None
+    #: Positions in ``vary`` whose slopes are also enclosed to second order (module docstring
+    #: of :meth:`enclose`); none by default.
+    second: tuple[int, ...] = ()
     jac: ca.Function = field(init=False, repr=False)
+    hess: ca.Function | None = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         d = _check_sx_vector(self.fun)
@@ -432,6 +448,16 @@ class BoxFunction:
         jac = [ca.densify(ca.jacobian(ca.vec(o), q[list(vary)])) for o in outs]
         object.__setattr__(self, "vary", vary)
         object.__setattr__(self, "jac", ca.Function(self.fun.name() + "_jac", [q], jac))
+        second = tuple(int(j) for j in self.second)
+        if any(not 0 <= j < len(vary) for j in second) or len(set(second)) != len(second):
+            raise ModelError(f"second must list distinct positions in vary; got {second}")
+        object.__setattr__(self, "second", second)
+        hess = None
+        if second:
+            # d/dq_vary of the columns ``second`` of each Jacobian: (nnz * ns) x nv, dense
+            cols = [ca.densify(ca.jacobian(ca.vec(J[:, list(second)]), q[list(vary)])) for J in jac]
+            hess = ca.Function(self.fun.name() + "_hess", [q], cols)
+        object.__setattr__(self, "hess", hess)
 
     @property
     def size(self) -> int:
@@ -469,11 +495,16 @@ class BoxFunction:
         K, nv = lo.shape[0], len(vary)
         usable = ~(jumps | jac_jumps)
         outputs, slope, jacobian = [], [], []
-        for (n_lo, n_hi), (c_lo, c_hi), (j_lo, j_hi) in zip(natural, at_c, slopes, strict=True):
+        second = self._second_order(lo, hi, c, r)
+        for i, ((n_lo, n_hi), (c_lo, c_hi), (j_lo, j_hi)) in enumerate(
+            zip(natural, at_c, slopes, strict=True)
+        ):
             nnz = n_lo.shape[1]
             # the Jacobian's nonzeros run down its columns: entry (i, j) is at i + nnz j
             j_lo = j_lo.reshape(K, nv, nnz).transpose(0, 2, 1)
             j_hi = j_hi.reshape(K, nv, nnz).transpose(0, 2, 1)
+            if second is not None:
+                j_lo, j_hi = _intersect_slopes(j_lo, j_hi, second[i], list(self.second))
             S = np.maximum(np.abs(j_lo), np.abs(j_hi))
             with np.errstate(invalid="ignore", over="ignore"):
                 terms = np.where(r[:, None, :] > 0, S * r[:, None, :], 0.0)
@@ -490,8 +521,44 @@ class BoxFunction:
             slope.append(np.where(ok[:, :, None], S, np.inf))
             jacobian.append((j_lo, j_hi))
         used = usable & np.all([np.isfinite(s).all(axis=(1, 2)) for s in slope], axis=0)
+        # (the second-order slopes need no more than the first-order form: an unusable one is
+        # [-inf, inf] and leaves the first-order slope as it is)
         jacobian = [
             (np.where(used[:, None, None], a, -np.inf), np.where(used[:, None, None], b, np.inf))
             for a, b in jacobian
         ]
         return BoxEnclosure(outputs, at_c, jacobian, slope, r, used)
+
+    def _second_order(
+        self, lo: Array, hi: Array, c: Array, r: Array
+    ) -> list[tuple[Array, Array]] | None:
+        """Second-order enclosures of the mean-value slopes J_j, j in ``second`` (positions in
+        ``vary``), per output (lo, hi) (K, nnz, len(second)); None without ``second``.
+
+        J_j = int_0^1 df/dq_j(c + t (q - c)) dt = df/dq_j(c) + int_0^1 (1 - t) sum_k
+        d2f/dq_j dq_k(c + t (q - c)) (q_k - c_k) dt (Taylor with integral rest, f twice
+        continuously differentiable on the box), so J_j lies in df/dq_j([c, c]) +-
+        sum_k max|d2f/dq_j dq_k(X)| r_k / 2: the rest is quadratic in the box's size where the
+        first-order slope's width is linear. Where a comparison of the Hessian's graph may
+        switch, or it is not finite, the interval is [-inf, inf] (the first order stands).
+        """
+        if self.hess is None:
+            return None
+        K, nv, ns = lo.shape[0], r.shape[1], len(self.second)
+        at_c, _ = _walk_box(self.jac, c, c)
+        H, h_jumps = _walk_box(self.hess, lo, hi)
+        out = []
+        for (c_lo, c_hi), (h_lo, h_hi) in zip(at_c, H, strict=True):
+            nnz = c_lo.shape[1] // nv
+            jc_lo = c_lo.reshape(K, nv, nnz).transpose(0, 2, 1)[:, :, list(self.second)]
+            jc_hi = c_hi.reshape(K, nv, nnz).transpose(0, 2, 1)[:, :, list(self.second)]
+            # entry (i + nnz j', k) of the Hessian block is at i + nnz j' + nnz ns k
+            S = np.maximum(np.abs(h_lo), np.abs(h_hi)).reshape(K, nv, ns, nnz)
+            with np.errstate(invalid="ignore", over="ignore"):
+                terms = np.where(r[:, :, None, None] > 0, S * r[:, :, None, None], 0.0)
+                rho = 0.5 * terms.sum(axis=1).transpose(0, 2, 1) * (1.0 + (nv + 4) * 2.0 * _U)
+                rho = rho + _ABS
+                m_lo, m_hi = _out(jc_lo - rho, jc_hi + rho)
+            bad = (h_jumps[:, None, None] | ~np.isfinite(rho)) | np.isnan(m_lo) | np.isnan(m_hi)
+            out.append((np.where(bad, -np.inf, m_lo), np.where(bad, np.inf, m_hi)))
+        return out

@@ -27,8 +27,9 @@ import numpy as np
 import pytest
 
 from qfi_opt import InputError, Schedule, load_model, schedule
+from qfi_opt.interval import BoxFunction
 from qfi_opt.robust import Cell, RobustOptions, certify_cells, check_uncertain, robust_problem
-from qfi_opt.robust.cells import _q_boxes
+from qfi_opt.robust.cells import _q_boxes, point_matrices
 from qfi_opt.robust.closed_loop import functions
 
 GRID = np.array([20.0, 25.0, 30.0])
@@ -176,3 +177,107 @@ def test_non_finite_cells_are_refused(nominal: Schedule, lo: list[float], hi: li
     prob = _problem(nominal, {"m": (1400.0, 1600.0)})
     with pytest.raises(InputError):
         certify_cells(prob, [Cell(v[0], v[1], np.array(lo), np.array(hi))])
+
+
+# --- the box bounds: tighter, and never below a sampled car's --------------------------------------
+#: The 4WS box of the README (m in [1300, 1800] kg, kf in [51200, 70400] N/rad) on the fastest
+#: grid interval of 5:60:56, where its bound was loosest relative to its cars.
+WIDE = {"m": (1300.0, 1800.0), "kf": (51200.0, 70400.0)}
+FAST = (59.0, 60.0)
+#: The box bound may exceed the largest per-car bound of the same proof (a cell of one car) at
+#: the cell's corners and centre by at most this factor (it was 5.0 before the box bounds were
+#: tightened: 0.2145 against 0.0432).
+BOX_OVER_CARS = 1.6
+ALPHA, W_MAX = 0.1, 1e-3
+
+
+@pytest.fixture(scope="module")
+def fast() -> Schedule:
+    return schedule(load_model("four_wheel_steering"), "v", np.array([58.0, 59.0, 60.0]), depth=1)
+
+
+def _corner_cars(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    axes = [np.array([a, 0.5 * (a + b), b]) for a, b in zip(lo, hi, strict=True)]
+    return np.array(np.meshgrid(*axes, indexing="ij")).reshape(len(axes), -1).T
+
+
+def _sinusoid_peaks(F: np.ndarray, G1: np.ndarray, n: int) -> tuple[float, float]:
+    """Lower bounds of the true limsup ||x|| and ||e|| of one car: the steady states under
+    w = a sin(omega t) with a = min(w_max, alpha / omega) (so |w| <= w_max, |dw/dt| <= alpha),
+    over a range of omega, and under the constant w = +-w_max."""
+    nz, nw = F.shape[0], G1.shape[1]
+    G2 = np.vstack([np.zeros((n, nw)), -np.eye(nw)])
+    z = np.linalg.solve(F, G1 @ np.full(nw, W_MAX))
+    px, pe = float(np.linalg.norm(z[:n])), float(np.linalg.norm(z[n:]))
+    t = np.linspace(0.0, 2 * np.pi, 64, endpoint=False)
+    for omega in np.geomspace(1e-2, 1e3, 60):
+        a = min(W_MAX, ALPHA / omega)
+        phasor = np.linalg.solve(1j * omega * np.eye(nz) - F, (G1 + 1j * omega * G2) @ np.full(nw, a))
+        Z = np.imag(phasor[None, :] * np.exp(1j * t)[:, None])
+        px = max(px, float(np.linalg.norm(Z[:, :n], axis=1).max()))
+        pe = max(pe, float(np.linalg.norm(Z[:, n:], axis=1).max()))
+    return px, pe
+
+
+def test_box_bound_is_close_to_its_cars_and_above_each(fast: Schedule) -> None:
+    """The state bound over the whole box on 59-60 m/s: at most BOX_OVER_CARS times the largest
+    bound the same proof gives each car alone (corners and centre, and mid-edges), and never
+    below any sampled car's reachable steady state (sinusoids and constants within w_max and
+    alpha). Before the box bounds were tightened (a proven piece was bisected only where the
+    Lyapunov route alone gave its bound) the ratio was 5.0."""
+    prob = _problem(fast, WIDE, alpha=ALPHA, w_max=W_MAX)
+    lo = np.array([WIDE["m"][0], WIDE["kf"][0]])
+    hi = np.array([WIDE["m"][1], WIDE["kf"][1]])
+    (box,) = certify_cells(prob, [Cell(*FAST, lo, hi)])
+    assert box.verified
+    cars = _corner_cars(np.array([FAST[0], *lo]), np.array([FAST[1], *hi]))
+    each = certify_cells(prob, [Cell(c[0], c[0], c[1:], c[1:]) for c in cars])
+    assert all(r.verified for r in each)
+    per_car = max(r.state_bound for r in each)
+    assert box.state_bound <= BOX_OVER_CARS * per_car, (box.state_bound, per_car)
+    F, G1 = point_matrices(prob, cars)
+    for k, r in enumerate(each):
+        px, pe = _sinusoid_peaks(F[k], G1[k], fast.model.n)
+        assert px <= r.state_bound and pe <= r.error_bound
+        assert px <= box.state_bound and pe <= box.error_bound
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_second_order_slopes_hold_at_dense_samples(nominal: Schedule, seed: int) -> None:
+    """The slopes of the mean-value form, now intersected with their second-order enclosures
+    df/dq_j(c) +- sum_k max|d2f/dq_j dq_k| r_k / 2: for samples q of random boxes (speeds,
+    four uncertain parameters, the deployed gains' rounding), f(q) lies in
+    f(c) + sum_j (q_j - c_j) [J_lo_j, J_hi_j] (the family every proof rests on), and the slopes
+    are no wider than the first-order ones."""
+    rng = np.random.default_rng(100 + seed)
+    names = ("m", "kf", "Iz", "kr")
+    ranges = {"m": (900, 2500), "kf": (2e4, 1e5), "Iz": (4e3, 8e3), "kr": (3e4, 8e4)}
+    prob = _problem(nominal, ranges)
+    fns = functions(prob)
+    lay = fns.layout
+    first = BoxFunction(fns.box.fun, vary=fns.box.vary)
+    full_lo = np.array([20.0] + [ranges[k][0] for k in names])
+    full_hi = np.array([25.0] + [ranges[k][1] for k in names])
+    a = rng.uniform(full_lo, full_hi)
+    b = np.minimum(a + rng.uniform(0.02, 0.3) * (full_hi - full_lo), full_hi)
+    qlo, qhi = _q_boxes(prob, fns, np.array([0]), a[None], b[None], exact=False)
+    enc, enc1 = fns.box.enclose(qlo, qhi), first.enclose(qlo, qhi)
+    assert enc.mean_value[0]
+    nv = len(fns.box.vary or ())
+    c = 0.5 * (qlo[0] + qhi[0])
+    fc = np.concatenate([np.ravel(np.array(o)) for o in fns.box.fun(c)])
+    J_lo = np.concatenate([j[0][0] for j in enc.jacobian])  # (nnz, nv)
+    J_hi = np.concatenate([j[1][0] for j in enc.jacobian])
+    J1_lo = np.concatenate([j[0][0] for j in enc1.jacobian])
+    J1_hi = np.concatenate([j[1][0] for j in enc1.jacobian])
+    assert np.all(J_hi - J_lo <= J1_hi - J1_lo)
+    assert np.any(J_hi - J_lo < 0.9 * (J1_hi - J1_lo))
+    for _ in range(200):
+        q = qlo[0] + rng.uniform(0, 1, qlo.shape[1]) * (qhi[0] - qlo[0])
+        fq = np.concatenate([np.ravel(np.array(o)) for o in fns.box.fun(q)])
+        d = (q - c)[:nv]
+        lo_sum = np.where(d >= 0, J_lo * d, J_hi * d).sum(axis=1)
+        hi_sum = np.where(d >= 0, J_hi * d, J_lo * d).sum(axis=1)
+        slack = 1e-12 * (np.abs(fc) + np.abs(J_hi * d).sum(axis=1) + 1.0)
+        assert np.all(fq >= fc + lo_sum - slack) and np.all(fq <= fc + hi_sum + slack)
+    assert lay.nz == 3

@@ -210,6 +210,10 @@ class Bounds:
 
     x: dict[str, Array]
     e: dict[str, Array]
+    #: Float estimates (not proven) of the centre car's own ellipsoid bounds: a floor the
+    #: piece's proven bounds could approach when it is bisected.
+    estimate_x: Array
+    estimate_e: Array
 
     @property
     def state(self) -> Array:
@@ -381,8 +385,9 @@ class _Ellipsoid:
         t = _golden(value, np.full(N, -_LOGIT), np.full(N, _LOGIT), _S_STEPS)
         return t, value(t)
 
-    def search(self, rate: Array) -> tuple[Array, Array]:
-        """(lam, s) with the smallest bound found: lam on a log grid, then golden steps."""
+    def search(self, rate: Array) -> tuple[Array, Array, Array]:
+        """(lam, s, value) with the smallest bound found: lam on a log grid, then golden steps;
+        ``value`` is that bound (a float estimate, not proven)."""
         N = rate.size
         best_v, best_g = np.full(N, np.inf), np.full(N, np.nan)
 
@@ -404,8 +409,8 @@ class _Ellipsoid:
         _golden(value, lo, hi, _LAM_STEPS)
         lam = rate * np.exp(np.where(np.isfinite(best_g), best_g, 0.0))
         Q1, Q2, _ = self.parts(lam)
-        t, _ = self.best_s(Q1, Q2)
-        return lam, 1.0 / (1.0 + np.exp(-t))
+        t, value = self.best_s(Q1, Q2)
+        return lam, 1.0 / (1.0 + np.exp(-t)), np.sqrt(np.maximum(value, 0.0))
 
 
 def _ellipsoid_test(Z: Family, Q: Array, w_max: float) -> AffineTest:
@@ -521,8 +526,10 @@ def ellipsoid_route(
     alpha: float,
     rows: slice,
     exhaustive: NDArray[np.bool_] | None = None,
-) -> Array:
-    """Proven limsup ||z[rows]|| by the two-input invariant ellipsoid (inf where not proven).
+) -> tuple[Array, Array]:
+    """Proven limsup ||z[rows]|| by the two-input invariant ellipsoid (inf where not proven),
+    and the float estimate of the bound of the best ellipsoid of the centre's car alone (not
+    proven: what refining the piece could approach; nan where there is none).
 
     lam and s are searched at the centre; the best Q is verified on the family, and where it
     fails, Q at smaller rates (more robust, larger); where those fail too and the piece is
@@ -531,16 +538,16 @@ def ellipsoid_route(
     """
     N, nz = Z.size, Z.center.mid.shape[1]
     nw = Z.center.mid.shape[2] - nz
-    out = np.full(N, np.inf)
+    out, estimate = np.full(N, np.inf), np.full(N, np.nan)
     F0, G0 = Z.center.mid[:, :, :nz], Z.center.mid[:, :, nz:]
     with np.errstate(all="ignore"):
         absc = abscissa_nan(F0)
     idx = np.flatnonzero((absc < 0) & np.isfinite(Z.center.mid).all(axis=(1, 2)))
     if idx.size == 0:
-        return out
+        return out, estimate
     G2 = alpha * np.vstack([np.zeros((n, nw)), -np.eye(nw)])
     ell = _Ellipsoid(F0[idx], G0[idx] * w_max, G2, rows)
-    lam, _ = ell.search(-absc[idx])
+    lam, _, estimate[idx] = ell.search(-absc[idx])
     Zk = Z.take(idx)
     for factor in _LAM_FALLBACK:
         k = np.flatnonzero(~np.isfinite(out[idx]))
@@ -554,7 +561,7 @@ def ellipsoid_route(
         t, _ = ell.best_s(*ell.parts(lam)[:2])
         s = (1.0 / (1.0 + np.exp(-t)))[k]
         out[idx[k]] = _vertex_ellipsoids(Zk.take(k), n, w_max, alpha, rows, lam[k], s)
-    return out
+    return out, estimate
 
 
 def all_bounds(
@@ -573,9 +580,11 @@ def all_bounds(
     nz = Z.center.mid.shape[1]
     zx, ze = lyapunov_route(decay, Z.block(slice(None), slice(nz, None)), n, w_max, alpha)
     X, E = cascade_route(Z, n, w_max, alpha, P_x, P_e)
-    ex = ellipsoid_route(Z, n, w_max, alpha, slice(0, n), exhaustive)
-    ee = ellipsoid_route(Z, n, w_max, alpha, slice(n, None), exhaustive)
+    ex, est_x = ellipsoid_route(Z, n, w_max, alpha, slice(0, n), exhaustive)
+    ee, est_e = ellipsoid_route(Z, n, w_max, alpha, slice(n, None), exhaustive)
     return Bounds(
         {"lyapunov": zx, "cascade": X, "ellipsoid": ex},
         {"lyapunov": ze, "cascade": E, "ellipsoid": ee},
+        est_x,
+        est_e,
     )

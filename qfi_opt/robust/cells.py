@@ -9,12 +9,13 @@ workers) and the answers are the same as those of one call over all cells.
 Per cell: F and G1 are enclosed on the cell (:class:`qfi_opt.interval.BoxFunction`, mean-value
 form); a Lyapunov matrix of F (the Lyapunov equation's at the centre, or the identity) is
 verified on the enclosure (:func:`qfi_opt.certify.verify_decay`). A piece that fails is checked
-at its centre (eigenvalues of F there: an eigenvalue with Re >= 0 is a counterexample, and the
-cell stops), then bisected along the coordinate that contributes most to the enclosure's width
+at its centre (eigenvalues of F there; an eigenvalue with Re >= 0 in floats is a candidate, and
+a counterexample, which stops the cell, once the inertia theorem proves an eigenvalue with
+Re > 0: :func:`proven_unstable`), then bisected along the coordinate that contributes most to the enclosure's width
 (the mean-value form's |dF/dq_j| r_j; the widest relative to the cell where the form is not
 used), up to ``depth`` times; at the last level its corners are checked too. A cell is
-"certified" when every piece is proven, "counterexample" when a car with an eigenvalue of F
-with Re >= 0 was found, and "not proven" otherwise.
+"certified" when every piece is proven, "counterexample" when a car was proven to have an
+eigenvalue of F with Re > 0, and "not proven" otherwise.
 """
 
 from __future__ import annotations
@@ -32,8 +33,8 @@ from .. import lmi
 from ..certify import DecayBounds
 from ..errors import InputError
 from ..interval import BoxEnclosure, to_enclosure
-from ..verify import Enclosure
-from .bounds import all_bounds, best_decay, decay_candidates, verify_decay_family
+from ..verify import Enclosure, exact, is_positive_definite
+from .bounds import all_bounds, best_decay, decay_candidates, lyap, verify_decay_family
 from .closed_loop import KW_RTOL, Functions, functions
 from .family import Family, abscissa_nan
 from .problem import Cell, RobustProblem, grid_interval
@@ -47,6 +48,9 @@ LMI_VERTEX_DIMS = 4
 _LMI_THETAS = (0.5, 0.8)
 #: Corners checked per failing piece at the last level (the widest coordinates' corners).
 _MAX_CORNER_DIMS = 6
+#: A proven piece is bisected further (within ``refine``) while its state or error bound exceeds
+#: 1 + REFINE_RTOL times its cell's floor (:func:`_near_floor`).
+REFINE_RTOL = 0.25
 
 CERTIFIED = "certified"
 COUNTEREXAMPLE = "counterexample"
@@ -58,7 +62,8 @@ class BoxCertificate:
     """What is proven on the region [v_lo, v_hi] x [lo, hi] (a cell, or a union of cells).
 
     ``status``: "certified" (F Hurwitz at every point, proven), "counterexample" (``car``, the
-    point (v, theta) (1 + d,), has an eigenvalue of F with real part ``car_abscissa`` >= 0), or
+    point (v, theta) (1 + d,), is proven to have an eigenvalue of F with real part > 0; the
+    float estimate of the largest is ``car_abscissa``), or
     "not proven" (neither; ``failed_lo``/``failed_hi`` (1 + d,) the sub-box whose proof failed,
     v first). ``beta`` and ``M``: the worst proven ||exp(F t)|| <= M e^{beta t} over the pieces;
     ``state_bound``/``error_bound``: proven limsup ||x|| and ||e|| for ||w|| <= w_max and
@@ -170,6 +175,8 @@ class _Tally:
     car: Array | None = None
     car_abscissa: float = -math.inf
     closest: float = -math.inf  # the largest abscissa seen at a failing piece's sampled points
+    floor_x: float = 0.0  # the largest float estimate of a piece centre's own bounds seen
+    floor_e: float = 0.0
     reason: str = ""
     open: bool = field(default=True)
 
@@ -248,6 +255,39 @@ def _abscissa(problem: RobustProblem, seg: NDArray[np.intp], points: Array) -> A
     return abscissa_nan(F)
 
 
+def proven_unstable(
+    problem: RobustProblem, points: Array, seg: NDArray[np.intp] | None = None
+) -> NDArray[np.bool_]:
+    """True where F at the car (K, 1 + d) is proven to have an eigenvalue with real part > 0,
+    for the deployed gains with their rounding and the Kw allowance (F enclosed at the point).
+
+    The inertia theorem (Ostrowski and Schneider, 1962): if F'P + PF > 0, then F has no
+    eigenvalue on the imaginary axis and as many with positive real part as P has positive
+    eigenvalues. P solves F'P + PF = I at F's midpoint (floats, taken as exact);
+    F'P + PF > 0 is proven on the enclosure (:func:`qfi_opt.verify.is_positive_definite`) and a
+    positive diagonal entry of P gives lambda_max(P) > 0.
+    """
+    fns = functions(problem)
+    pts = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    if seg is None:
+        g = problem.grid
+        seg = np.clip(np.searchsorted(g, pts[:, 0], side="right") - 1, 0, g.size - 2)
+    qlo, qhi = _q_boxes(problem, fns, seg, pts, pts, exact=False)
+    (flo, fhi), _ = fns.box.natural(qlo, qhi)
+    nz = fns.layout.nz
+    F = _matrices(flo, fhi, nz, nz)
+    good = np.isfinite(F.mid).all(axis=(1, 2)) & np.isfinite(F.rad).all(axis=(1, 2))
+    mid = np.where(good[:, None, None], F.mid, 0.0)
+    P = lyap(mid.transpose(0, 2, 1), np.broadcast_to(np.eye(nz), mid.shape).copy())
+    good &= np.isfinite(P).all(axis=(1, 2))
+    P = np.where(good[:, None, None], P, 0.0)
+    Pe = exact(P)
+    Fe = Enclosure(mid, np.where(good[:, None, None], F.rad, 0.0))
+    S = (Fe.T @ Pe + Pe @ Fe).sym()
+    positive = np.diagonal(P, axis1=1, axis2=2).max(axis=1) > 0
+    return np.asarray(good & positive & is_positive_definite(S))
+
+
 # --- one level of bisection ---------------------------------------------------------------------
 def _split_dims(
     pieces: _Pieces, slope: Array, radius: Array, used: NDArray[np.bool_], span: Array
@@ -314,17 +354,22 @@ def _check_points(
 ) -> Array:
     """Eigenvalues of F at ``points`` (in pieces ``owner``): a real part >= 0 makes the cell a
     counterexample (the worst point kept); returns the largest real part per piece."""
-    absc = _abscissa(problem, seg_of_cell[pieces.cell[owner]], points)
+    seg = seg_of_cell[pieces.cell[owner]]
+    absc = _abscissa(problem, seg, points)
     worst = np.full(pieces.cell.size, -np.inf)
     np.fmax.at(worst, owner, absc)
+    proven = np.zeros(absc.size, dtype=bool)
+    cand = np.flatnonzero(absc >= 0)
+    if cand.size:  # a float eigenvalue is not a proof: the inertia theorem is
+        proven[cand] = proven_unstable(problem, points[cand], seg[cand])
     for j in np.argsort(-absc, kind="stable"):
         t = tallies[int(pieces.cell[owner[j]])]
-        if absc[j] >= 0 and t.status != COUNTEREXAMPLE:
+        if proven[j] and t.status != COUNTEREXAMPLE:
             k = int(owner[j])
             t.status, t.open = COUNTEREXAMPLE, False
             t.car, t.car_abscissa = points[j].copy(), float(absc[j])
             t.failed = (pieces.lo[k].copy(), pieces.hi[k].copy())
-            t.reason = "F has an eigenvalue with real part >= 0 at this car"
+            t.reason = "F has an eigenvalue with real part > 0 at this car (proven)"
     return worst
 
 
@@ -341,8 +386,8 @@ def _not_proven(pieces: _Pieces, worst: Array, tallies: list[_Tally], depth: int
         t.status = NOT_PROVEN
         t.reason = (
             f"no Lyapunov matrix proves F Hurwitz on a sub-box after {depth} bisections, and "
-            f"no car with an eigenvalue of F with Re >= 0 was found (largest real part at the "
-            f"points tried: {t.closest:.4g})"
+            f"no car was proven unstable (an eigenvalue of F with Re > 0; largest real part "
+            f"at the points tried: {t.closest:.4g})"
         )
 
 
@@ -401,6 +446,8 @@ class _Proof:
     state: Array
     error: Array
     tight: NDArray[np.bool_]
+    estimate_x: Array  # the centre car's own float bounds (nan where none)
+    estimate_e: Array
 
 
 def _prove_pieces(
@@ -420,6 +467,7 @@ def _prove_pieces(
     opt = problem.options
     wanted = opt.alpha is not None and opt.w_max is not None
     tight = np.full(N, not wanted)
+    est_x, est_e = np.full(N, np.nan), np.full(N, np.nan)
     idx = np.flatnonzero(own)
     if wanted and idx.size:
         s = seg[idx]
@@ -435,6 +483,7 @@ def _prove_pieces(
         )
         x[idx], e[idx] = b.state, b.error
         tight[idx] = b.tight
+        est_x[idx], est_e[idx] = b.estimate_x, b.estimate_e
     inherited = np.isfinite(pieces.M)
     with np.errstate(invalid="ignore", divide="ignore"):
         parent_ratio = np.where(inherited, pieces.M / np.abs(pieces.beta), np.inf)
@@ -446,6 +495,8 @@ def _prove_pieces(
         np.minimum(x, pieces.state),
         np.minimum(e, pieces.error),
         tight & own,
+        est_x,
+        est_e,
     )
 
 
@@ -516,7 +567,7 @@ def _level(
     final = last | ~can | (pieces.refined >= problem.options.refine)
     proof = _prove_pieces(problem, pieces, seg, Z, final)
     is_open = np.array([tallies[int(c)].open for c in pieces.cell], dtype=bool)
-    done = proof.proven & (proof.tight | final)
+    done = proof.proven & ((proof.tight & _near_floor(pieces, proof, tallies)) | final)
     _tally(pieces, proof, done & is_open, tallies)
     refine = np.flatnonzero(proof.proven & ~done & is_open)
     bad = np.flatnonzero(~proof.proven & is_open)
@@ -525,6 +576,22 @@ def _level(
         go = _failures(problem, pieces.take(bad), seg_of_cell, ~can[bad] | last, last, tallies)
         parts.append(_bisect(pieces.take(bad[go]), dim[bad[go]]))
     return _Pieces.concat(parts)
+
+
+def _near_floor(pieces: _Pieces, proof: _Proof, tallies: list[_Tally]) -> NDArray[np.bool_]:
+    """Where a proven piece's bounds are within REFINE_RTOL of its cell's floor (the largest
+    float estimate of a piece centre's own ellipsoid bounds seen in the cell, this level's
+    included): bisecting it could not lower the cell's figures much. The floor only decides
+    what is refined; every figure reported is proven."""
+    for k in np.flatnonzero(np.isfinite(proof.estimate_x) & np.isfinite(proof.estimate_e)):
+        t = tallies[int(pieces.cell[k])]
+        t.floor_x = max(t.floor_x, float(proof.estimate_x[k]))
+        t.floor_e = max(t.floor_e, float(proof.estimate_e[k]))
+    fx = np.array([tallies[int(c)].floor_x for c in pieces.cell])
+    fe = np.array([tallies[int(c)].floor_e for c in pieces.cell])
+    slack = 1.0 + REFINE_RTOL
+    with np.errstate(invalid="ignore"):
+        return np.asarray((proof.state <= slack * fx) & (proof.error <= slack * fe))
 
 
 def _inherit(p: _Pieces, proof: _Proof, idx: NDArray[np.intp]) -> _Pieces:

@@ -189,7 +189,8 @@ def _functions(
         )
     lay = Layout(model.n, model.m, model.nw, len(names))
     fun = closed_loop_sx(model, parameter, names)
-    return Functions(model, lay, BoxFunction(fun, vary=tuple(range(lay.varying))))
+    box = BoxFunction(fun, vary=tuple(range(lay.varying)), second=tuple(range(1 + lay.d)))
+    return Functions(model, lay, box)
 
 
 def functions(problem: RobustProblem) -> Functions:

@@ -25,7 +25,7 @@ Array = NDArray[np.float64]
 #: Bisections allowed per cell by default.
 DEPTH = 8
 #: Further bisections of a proven piece, by default, to tighten its bounds.
-REFINE = 4
+REFINE = 8
 #: Largest number of sub-boxes a box may be split into up front (the product of ``splits``).
 MAX_SPLIT_BOXES = 10**7
 
