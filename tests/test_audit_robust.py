@@ -20,16 +20,21 @@ Holes found (each fixed, the test failing before the fix):
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
 import pytest
 
+import qfi_opt
 from qfi_opt import InputError, Schedule, load_model, schedule
 from qfi_opt.interval import BoxFunction
 from qfi_opt.robust import Cell, RobustOptions, certify_cells, check_uncertain, robust_problem
-from qfi_opt.robust.cells import _q_boxes, point_matrices
+from qfi_opt.output import jsonable
+from qfi_opt.report.data import _uncertain_data, validate_certificate
+from qfi_opt.robust.cells import _q_boxes, point_matrices, proven_unstable
 from qfi_opt.robust.closed_loop import functions
 
 GRID = np.array([20.0, 25.0, 30.0])
@@ -281,3 +286,119 @@ def test_second_order_slopes_hold_at_dense_samples(nominal: Schedule, seed: int)
         slack = 1e-12 * (np.abs(fc) + np.abs(J_hi * d).sum(axis=1) + 1.0)
         assert np.all(fq >= fc + lo_sum - slack) and np.all(fq <= fc + hi_sum + slack)
     assert lay.nz == 3
+
+
+# --- counterexamples: proven, named, and in certificate.json --------------------------------------
+def _region_schema() -> dict[str, object]:
+    schema = json.loads(Path(qfi_opt.__file__).with_name("certificate.schema.json").read_text())
+    return {"$schema": schema["$schema"], "$defs": schema["$defs"], "$ref": "#/$defs/uncertain"}
+
+
+def test_light_front_tyres_counterexample_is_proven_and_validates() -> None:
+    """kf down to 15000 N/rad (split in 4): the failing sub-box and car are named, the car lies
+    in the sub-box, the sub-box in its cell, the car is proven unstable (inertia theorem) and
+    independently unstable (CasADi's Jacobian of the simulated (x, p) loop); the certified
+    sub-boxes keep their figures; certificate.json's section validates, and a region that says
+    'certified' with a car, or 'counterexample' without one, does not."""
+    plant = load_model("four_wheel_steering")
+    s = schedule(plant, "v", np.array([25.0, 30.0, 35.0]), alpha=ALPHA, w_max=W_MAX,
+                 uncertain={"kf": (15000.0, 64000.0)}, splits={"kf": 4})  # fmt: skip
+    rob = s.uncertain
+    assert rob is not None and not rob.certified and not s.certified
+    bad = rob.counterexample
+    assert bad is not None and bad.car is not None
+    assert np.all(bad.failed_lo <= bad.car) and np.all(bad.car <= bad.failed_hi)
+    assert bad.v_lo <= bad.failed_lo[0] and bad.failed_hi[0] <= bad.v_hi
+    assert bad.lo[0] <= bad.failed_lo[1] and bad.failed_hi[1] <= bad.hi[0]
+    prob = _problem(s, {"kf": (15000.0, 64000.0)})
+    assert proven_unstable(prob, bad.car[None])[0]
+    car = {"v": float(bad.car[0]), "kf": float(bad.car[1])}
+    _, Kw, _ = s.gains_at(car["v"])
+    Axp, _ = _xp_jacobian(s, car, Kw)
+    assert np.linalg.eigvals(Axp).real.max() > 0
+    assert "kf = " in rob.why_not() and "proven" in bad.reason
+    good = [c for c in rob.cells if c.verified]
+    assert good and all(math.isfinite(c.state_bound) for c in good)
+    assert rob.boxes[-1].verified  # kf in [51750, 64000]: certified at every speed
+    data = jsonable(_uncertain_data(rob, s.model))
+    validate_certificate(data, _region_schema())
+    broken = json.loads(json.dumps(data))
+    broken["cells"][-1]["car"] = broken["cells"][0]["car"] or {"v": 25.0, "kf": 2e4}
+    with pytest.raises(InputError, match="schema"):
+        validate_certificate(broken, _region_schema())
+    broken = json.loads(json.dumps(data))
+    first_bad = next(c for c in broken["cells"] if c["status"] == "counterexample")
+    first_bad["car"] = None
+    with pytest.raises(InputError, match="schema"):
+        validate_certificate(broken, _region_schema())
+
+
+def test_a_float_eigenvalue_alone_names_no_car(nominal: Schedule) -> None:
+    """m down to 1e-300 kg: F's entries reach ~1e304, where a float eigenvalue says nothing.
+    Before the fix the cell was a 'counterexample' naming the car m = 1e-300 on the strength of
+    np.linalg.eigvals alone; the inertia theorem proves no such car, so it is 'not proven'."""
+    prob = _problem(nominal, {"m": (1e-300, 1500.0)}, depth=3)
+    (res,) = certify_cells(prob, [Cell(20.0, 25.0, np.array([1e-300]), np.array([1500.0]))])
+    assert res.status == "not proven" and res.car is None
+
+
+# --- the certificate's assumptions ----------------------------------------------------------------
+ILL_CONDITIONED = '''
+"""x' = -c x1 + x2 / v + u1 + w, x2' = -x2 + c u2 + w / 2: B = diag(1, c), cond(B) = 1 / c."""
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+
+from qfi_opt.symbolic import parameter
+
+STATES = ("x1", "x2")
+INPUTS = ("u1", "u2")
+DISTURBANCES = ("w",)
+WEIGHTS = {"Q": [[1.0, 0.0], [0.0, 1.0]], "R": [[1.0, 0.0], [0.0, 1.0]]}
+
+
+@dataclass(frozen=True)
+class Parameters:
+    v: float = parameter(10.0, "m/s", "speed", lower=0.0)
+    c: float = parameter(2.0, "1", "input gain", lower=0.0)
+
+
+def f(x: Any, u: Any, w: Any, p: Parameters) -> Any:
+    return ca.vertcat(-p.c * x[0] + x[1] / p.v + u[0] + w[0], -x[1] + p.c * u[1] + 0.5 * w[0])
+'''
+
+
+def test_the_kw_allowance_is_checked_not_assumed(tmp_path: Path) -> None:
+    """KW_RTOL, the allowance for the deployed float Kw = -pinv(B0) Bw0, was stated in the notes
+    but never checked: with cond(B0) = 1e5 the float pinv's error (~cond(B0) u) can exceed it,
+    and the box was certified all the same. Now the certificate says which cond(B0) it found
+    and is not certified where the allowance does not cover it."""
+    path = tmp_path / "ill_conditioned.py"
+    path.write_text(ILL_CONDITIONED, encoding="utf-8")
+    grid = np.array([8.0, 12.0])
+    good = schedule(load_model(str(path)), "v", grid, uncertain={"c": (1.5, 2.5)}, depth=4)
+    assert good.uncertain is not None and good.uncertain.certified
+    note = next(n for n in good.uncertain.notes if "KW_RTOL" in n)
+    assert "cond(B0) <= 2" in note and "is within" in note
+    bad = schedule(load_model(str(path), c=1e-5), "v", grid, uncertain={"c": (0.9e-5, 1.1e-5)}, depth=4)
+    rob = bad.uncertain
+    assert rob is not None and not rob.certified and not bad.certified
+    assert all(c.verified for c in rob.cells)  # the cells alone would certify
+    assert "NOT within KW_RTOL" in rob.why_not() and "1e+05" in rob.why_not()
+    assert rob.as_dict()["certified"] is False
+
+
+def test_notes_state_what_the_bounds_need(nominal: Schedule) -> None:
+    """The notes name w_max and alpha when the bounds are given, say 'stability only' when not,
+    and say the certificate is for constant speeds and cars."""
+    s = schedule(load_model("four_wheel_steering"), "v", GRID, alpha=ALPHA, w_max=W_MAX,
+                 uncertain={"m": (1450.0, 1550.0)}, depth=2)  # fmt: skip
+    assert s.uncertain is not None
+    notes = " ".join(s.uncertain.notes)
+    assert f"w_max = {W_MAX:g}" in notes and f"alpha = {ALPHA:g}" in notes
+    assert "constant in time" in notes
+    s = schedule(load_model("four_wheel_steering"), "v", GRID, alpha=ALPHA,
+                 uncertain={"m": (1450.0, 1550.0)}, depth=2)  # fmt: skip
+    assert s.uncertain is not None and "stability only" in " ".join(s.uncertain.notes)
+    assert math.isinf(s.uncertain.state_bound)

@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 
 from ..symbolic import SymbolicPlant
 from .cells import CERTIFIED, COUNTEREXAMPLE, NOT_PROVEN, BoxCertificate, certify_cells
-from .closed_loop import KW_RTOL
+from .closed_loop import KW_RTOL, KwCheck, check_kw
 from .problem import Cell, RobustOptions, RobustProblem, UncertainBox, make_cells
 
 Array = NDArray[np.float64]
@@ -74,10 +74,13 @@ class RobustCertificate:
     intervals: tuple[BoxCertificate, ...]
     boxes: tuple[BoxCertificate, ...]
     notes: tuple[str, ...] = ()
+    #: Whether the deployed Kw's allowance KW_RTOL was found to cover the float pinv's error
+    #: (:func:`~qfi_opt.robust.closed_loop.check_kw`); the certificate needs it.
+    kw_covered: bool = True
 
     @property
     def certified(self) -> bool:
-        return all(c.verified for c in self.cells)
+        return self.kw_covered and all(c.verified for c in self.cells)
 
     @property
     def state_bound(self) -> float:
@@ -119,6 +122,8 @@ class RobustCertificate:
 
     def why_not(self) -> str:
         """Why the box is not certified ("" when it is)."""
+        if not self.kw_covered:
+            return next(n for n in self.notes if "KW_RTOL" in n)
         bad = [c for c in self.cells if not c.verified]
         if not bad:
             return ""
@@ -178,11 +183,14 @@ def robust_problem(
     )
 
 
-def _notes(options: RobustOptions) -> tuple[str, ...]:
+def _notes(options: RobustOptions, kw: KwCheck, parameter: str) -> tuple[str, ...]:
     notes = [
         "the observer and the compensation Kw are built on the nominal model; the certificate "
         "is of the full closed loop of the true car (plant and observer states)",
-        f"the deployed Kw is taken within {KW_RTOL:g} ||Kw|| of -B0^+ Bw0 (the float pinv)",
+        f"for every constant {parameter} and car: the scheduling and the uncertain parameters are "
+        "taken constant in time (a time-varying scheduling parameter is covered by the "
+        "time-varying certificate of the nominal car only)",
+        kw.note(),
     ]
     if options.alpha is None or options.w_max is None:
         notes.append(
@@ -222,7 +230,8 @@ def robust_certificate(
         summarise(results[b::nb], float(grid[0]), float(grid[-1]), blo[b], bhi[b])
         for b in range(nb)
     )
+    kw = check_kw(problem)
     return RobustCertificate(
         problem.parameter, box, problem.options, tuple(results), intervals, boxes,
-        _notes(problem.options),
+        _notes(problem.options, kw, problem.parameter), kw.covered,
     )  # fmt: skip

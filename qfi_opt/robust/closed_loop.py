@@ -19,6 +19,7 @@ rebuilds them once.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -198,3 +199,40 @@ def functions(problem: RobustProblem) -> Functions:
     return _functions(
         problem.source, problem.source_sha256, problem.values, problem.parameter, problem.names
     )
+
+
+#: The float pinv's relative error is taken as at most KW_SAFETY cond(B0) u (u = 2^-53; LAPACK's
+#: SVD and the products, a generous constant for the small m of a model).
+KW_SAFETY = 1024.0
+
+
+@dataclass(frozen=True)
+class KwCheck:
+    """How the deployed Kw's allowance KW_RTOL was checked: the largest cond(B0) at the grid
+    points and the intervals' midpoints, and whether KW_SAFETY cond(B0) u stays within KW_RTOL
+    there (between those points it is assumed, as the note says)."""
+
+    cond: float
+    covered: bool
+
+    def note(self) -> str:
+        est = KW_SAFETY * self.cond * 2.0**-53
+        verdict = "within" if self.covered else "NOT within"
+        return (
+            f"the deployed Kw (-pinv(B0) Bw0 in floats) is taken within KW_RTOL = {KW_RTOL:g} "
+            f"||Kw|| of the exact one: cond(B0) <= {self.cond:.4g} at the grid points and the "
+            f"intervals' midpoints, so its error estimate {est:.2g} is {verdict} KW_RTOL there "
+            f"(assumed between them)"
+        )
+
+
+def check_kw(problem: RobustProblem) -> KwCheck:
+    """cond(B0) of the nominal model at the grid points and the intervals' midpoints."""
+    model = functions(problem).model
+    g = problem.grid
+    v = np.concatenate([g, 0.5 * (g[:-1] + g[1:])])
+    _, B, _ = model.linearize_many(**{problem.parameter: v})
+    with np.errstate(all="ignore"):
+        cond = float(np.max(np.linalg.cond(B)))
+    ok = math.isfinite(cond) and KW_SAFETY * cond * 2.0**-53 <= KW_RTOL
+    return KwCheck(cond if math.isfinite(cond) else math.inf, ok)
