@@ -100,7 +100,9 @@ def main() -> None:
         rows.append((c.v_lo, c.v_hi, c.state_bound, px, tr[:, 0].max(), c.error_bound, pe,
                      tr[:, 1].max(), c.pieces))  # fmt: skip
     R = np.array(rows)
-    print(f"certified {rob.certified}; CPU {cpu:.1f} s for the schedule; {int(R[:, 8].sum())} pieces")
+    print(
+        f"certified {rob.certified}; CPU {cpu:.1f} s for the schedule; {int(R[:, 8].sum())} pieces"
+    )
     print("| | box | per car | reached | box / per car |")
     print("|---|---|---|---|---|")
     for name, (b, p, t) in (("limsup ||x||", (2, 3, 4)), ("limsup ||e||", (5, 6, 7))):

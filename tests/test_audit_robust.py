@@ -31,9 +31,9 @@ import pytest
 import qfi_opt
 from qfi_opt import InputError, Schedule, load_model, schedule
 from qfi_opt.interval import BoxFunction
-from qfi_opt.robust import Cell, RobustOptions, certify_cells, check_uncertain, robust_problem
 from qfi_opt.output import jsonable
 from qfi_opt.report.data import _uncertain_data, validate_certificate
+from qfi_opt.robust import Cell, RobustOptions, certify_cells, check_uncertain, robust_problem
 from qfi_opt.robust.cells import _q_boxes, point_matrices, proven_unstable
 from qfi_opt.robust.closed_loop import functions
 
@@ -142,7 +142,9 @@ def test_a_box_whose_enclosure_overflows_is_not_proven_not_a_crash(nominal: Sche
     "box",
     [{"m": (1500.0, 1.7e308)}, {"m": (1e-300, 1e300)}, {"kf": (64000.0, 1e308)}],
 )
-def test_huge_boxes_are_never_certified(nominal: Schedule, box: dict[str, tuple[float, float]]) -> None:
+def test_huge_boxes_are_never_certified(
+    nominal: Schedule, box: dict[str, tuple[float, float]]
+) -> None:
     """Finite boxes near the end of the float range (midpoints that would overflow as
     (lo + hi) / 2): never certified; a car they name lies inside the box and is unstable."""
     prob = _problem(nominal, box, alpha=0.1, w_max=1e-3, depth=2)
@@ -178,7 +180,9 @@ def test_non_finite_input_is_refused_before_any_work(
     [([1400.0], [math.inf], (20.0, 25.0)), ([math.nan], [1600.0], (20.0, 25.0)),
      ([1400.0], [1600.0], (20.0, math.inf)), ([1400.0], [1600.0], (math.nan, 25.0))],
 )  # fmt: skip
-def test_non_finite_cells_are_refused(nominal: Schedule, lo: list[float], hi: list[float], v: tuple[float, float]) -> None:
+def test_non_finite_cells_are_refused(
+    nominal: Schedule, lo: list[float], hi: list[float], v: tuple[float, float]
+) -> None:
     prob = _problem(nominal, {"m": (1400.0, 1600.0)})
     with pytest.raises(InputError):
         certify_cells(prob, [Cell(v[0], v[1], np.array(lo), np.array(hi))])
@@ -217,7 +221,9 @@ def _sinusoid_peaks(F: np.ndarray, G1: np.ndarray, n: int) -> tuple[float, float
     t = np.linspace(0.0, 2 * np.pi, 64, endpoint=False)
     for omega in np.geomspace(1e-2, 1e3, 60):
         a = min(W_MAX, ALPHA / omega)
-        phasor = np.linalg.solve(1j * omega * np.eye(nz) - F, (G1 + 1j * omega * G2) @ np.full(nw, a))
+        phasor = np.linalg.solve(
+            1j * omega * np.eye(nz) - F, (G1 + 1j * omega * G2) @ np.full(nw, a)
+        )
         Z = np.imag(phasor[None, :] * np.exp(1j * t)[:, None])
         px = max(px, float(np.linalg.norm(Z[:, :n], axis=1).max()))
         pe = max(pe, float(np.linalg.norm(Z[:, n:], axis=1).max()))
@@ -381,7 +387,9 @@ def test_the_kw_allowance_is_checked_not_assumed(tmp_path: Path) -> None:
     assert good.uncertain is not None and good.uncertain.certified
     note = next(n for n in good.uncertain.notes if "KW_RTOL" in n)
     assert "cond(B0) <= 2" in note and "is within" in note
-    bad = schedule(load_model(str(path), c=1e-5), "v", grid, uncertain={"c": (0.9e-5, 1.1e-5)}, depth=4)
+    bad = schedule(
+        load_model(str(path), c=1e-5), "v", grid, uncertain={"c": (0.9e-5, 1.1e-5)}, depth=4
+    )
     rob = bad.uncertain
     assert rob is not None and not rob.certified and not bad.certified
     assert all(c.verified for c in rob.cells)  # the cells alone would certify

@@ -409,8 +409,8 @@ class _Ellipsoid:
         _golden(value, lo, hi, _LAM_STEPS)
         lam = rate * np.exp(np.where(np.isfinite(best_g), best_g, 0.0))
         Q1, Q2, _ = self.parts(lam)
-        t, value = self.best_s(Q1, Q2)
-        return lam, 1.0 / (1.0 + np.exp(-t)), np.sqrt(np.maximum(value, 0.0))
+        t, size = self.best_s(Q1, Q2)
+        return lam, 1.0 / (1.0 + np.exp(-t)), np.sqrt(np.maximum(size, 0.0))
 
 
 def _ellipsoid_test(Z: Family, Q: Array, w_max: float) -> AffineTest:

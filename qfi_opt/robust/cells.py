@@ -276,7 +276,7 @@ def proven_unstable(
     (flo, fhi), _ = fns.box.natural(qlo, qhi)
     nz = fns.layout.nz
     F = _matrices(flo, fhi, nz, nz)
-    good = np.isfinite(F.mid).all(axis=(1, 2)) & np.isfinite(F.rad).all(axis=(1, 2))
+    good = np.asarray(np.isfinite(F.mid).all(axis=(1, 2)) & np.isfinite(F.rad).all(axis=(1, 2)))
     mid = np.where(good[:, None, None], F.mid, 0.0)
     P = lyap(mid.transpose(0, 2, 1), np.broadcast_to(np.eye(nz), mid.shape).copy())
     good &= np.isfinite(P).all(axis=(1, 2))
