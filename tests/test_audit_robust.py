@@ -15,7 +15,19 @@ Holes found (each fixed, the test failing before the fix):
   (within KW_RTOL of -B0^+ Bw0) nor for a disturbance matched only to MATCH_RTOL;
 * a finite, admissible box whose enclosure overflows (Iz down to 1e-320) crashed certify_cells
   with LinAlgError (LAPACK on the overflowed hull) instead of "not proven"; a NaN nominal value
-  was refused as "outside its uncertain range" instead of as not finite.
+  was refused as "outside its uncertain range" instead of as not finite;
+* a counterexample was a float eigenvalue with Re >= 0 and nothing more: m down to 1e-300 named
+  a car where F's entries are ~1e304 (now proven by the inertia theorem, or no car is named);
+* the box bounds were loose: 0.352 over the README's box (5-60 m/s) against 0.047 for its
+  cars one by one (now 0.056: second-order slopes, and proven pieces bisected while their
+  bounds are far above their cell's floor);
+* the deployed Kw's allowance KW_RTOL was stated in the notes but never checked (a plant with
+  cond(B0) = 1e5 was certified); the notes did not say the certificate is for constant speeds;
+* certificate.json's regions could say "certified" with a car, or "counterexample" without one,
+  and still follow the schema.
+
+Checked and found sound: the chunk invariance, the per-interval and per-box summaries, the
+failing sub-box containing its car and lying in its cell, and the bounds against steady states.
 """
 
 from __future__ import annotations
