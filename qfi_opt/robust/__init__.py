@@ -41,8 +41,12 @@ mean-value form over the model's own CasADi expressions, :class:`qfi_opt.interva
 those of :meth:`qfi_opt.Schedule.gains_at` (K, L interpolated, with their rounding; Kw0 within
 ``KW_RTOL``). A cell that fails is bisected (along the coordinate that widens F's enclosure
 most) up to ``depth`` times; its pieces' centres, and at the end their corners, are checked by
-eigenvalues: a car with an eigenvalue of F with real part >= 0 is a counterexample, reported
-with the sub-box that contains it; otherwise a cell that cannot be proven is "not proven".
+eigenvalues: a car with an eigenvalue of F with real part >= 0 in floats is a candidate, and a
+counterexample, reported with the sub-box that contains it, once the inertia theorem proves an
+eigenvalue with real part > 0 (:func:`~qfi_opt.robust.cells.proven_unstable`); otherwise a cell
+that cannot be proven is "not proven". A proven piece is bisected further (up to ``refine``
+times) while its bounds exceed 1 + ``REFINE_RTOL`` times its cell's floor, the largest float
+estimate of a piece centre's own ellipsoid bound (the floor only steers the bisection).
 
 **Bounds.** With ||w|| <= w_max and ||dw/dt|| <= alpha (both needed off the nominal car), the
 ultimate bounds on ||x|| and ||e|| are the smallest of three proven routes

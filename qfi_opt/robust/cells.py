@@ -352,8 +352,9 @@ def _check_points(
     points: Array,
     tallies: list[_Tally],
 ) -> Array:
-    """Eigenvalues of F at ``points`` (in pieces ``owner``): a real part >= 0 makes the cell a
-    counterexample (the worst point kept); returns the largest real part per piece."""
+    """Eigenvalues of F at ``points`` (in pieces ``owner``): a real part >= 0 in floats that
+    :func:`proven_unstable` proves makes the cell a counterexample (the worst point kept);
+    returns the largest real part per piece."""
     seg = seg_of_cell[pieces.cell[owner]]
     absc = _abscissa(problem, seg, points)
     worst = np.full(pieces.cell.size, -np.inf)

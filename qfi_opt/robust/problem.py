@@ -167,8 +167,8 @@ class RobustOptions:
     ``alpha`` bounds ||dw/dt|| and ``w_max`` bounds ||w||: an off-nominal car's state and error
     bounds need both (the mismatch feeds w itself into the loop); without them only stability is
     certified. ``depth``: bisections allowed per cell; ``refine``: bisections a proven piece
-    may still take (within ``depth``) to tighten its bounds where only the Lyapunov route gave
-    one (each doubles that piece's cost).
+    may still take (within ``depth``) to tighten its bounds while they exceed 1.25 times its
+    cell's floor (:func:`qfi_opt.robust.cells._near_floor`; each doubles that piece's cost).
     """
 
     alpha: float | None = None
