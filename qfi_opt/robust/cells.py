@@ -568,7 +568,12 @@ def _level(
     final = last | ~can | (pieces.refined >= problem.options.refine)
     proof = _prove_pieces(problem, pieces, seg, Z, final)
     is_open = np.array([tallies[int(c)].open for c in pieces.cell], dtype=bool)
-    done = proof.proven & ((proof.tight & _near_floor(pieces, proof, tallies)) | final)
+    opt = problem.options
+    if opt.alpha is None or opt.w_max is None:  # stability only: nothing to tighten
+        near = np.ones(pieces.cell.size, dtype=bool)
+    else:
+        near = _near_floor(pieces, proof, tallies)
+    done = proof.proven & ((proof.tight & near) | final)
     _tally(pieces, proof, done & is_open, tallies)
     refine = np.flatnonzero(proof.proven & ~done & is_open)
     bad = np.flatnonzero(~proof.proven & is_open)
