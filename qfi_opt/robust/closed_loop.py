@@ -8,7 +8,9 @@ q holds, in order, the coordinates the enclosures vary over,
 * eps (m nw): the deployed Kw = Kw0 + eps ||Kw0||_F, |eps| <= KW_RTOL,
 
 and then the exact data of the grid interval (v0, v1, K0, K1, L0, L1; vectors column-major).
-The outputs are F and G1 of z' = F z + G1 w + G2 dw/dt (see :mod:`qfi_opt.robust`).
+The outputs are F and G1 of z' = F z + G1 w + G2 dw/dt (see :mod:`qfi_opt.robust`), with
+G1 = [B Kw + Bw; L (dB Kw + dBw)] exactly for the deployed Kw (not L (B Kw + Bw) in the error
+row: the two differ by L (B0 Kw + Bw0), which the deployed Kw does not make 0).
 
 Functions are built from the model's name or file path and cached per process
 (:func:`functions`), so that a worker given a :class:`~qfi_opt.robust.problem.RobustProblem`
@@ -17,6 +19,7 @@ rebuilds them once.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -117,9 +120,11 @@ def _parameters(
 def closed_loop_sx(model: SymbolicPlant, parameter: str, names: Sequence[str]) -> ca.Function:
     """F(q) and G1(q) (column-major, dense) of the true car under the nominal controller.
 
-    F = [[A + B K, B Kw], [L (dA + dB K), -L Bw0 + L dB Kw]], G1 = [D; L D], D = B Kw + Bw,
-    with A, B, Bw at (v, theta), A0, B0, Bw0 at (v, nominal), dA = A - A0, dB = B - B0, and the
-    deployed gains K, L (interpolated, plus the rounding coordinates) and Kw.
+    F = [[A + B K, B Kw], [L (dA + dB K), -L Bw0 + L dB Kw]], G1 = [D; L (dB Kw + dBw)],
+    D = B Kw + Bw, with A, B, Bw at (v, theta), A0, B0, Bw0 at (v, nominal), dA = A - A0,
+    dB = B - B0, dBw = Bw - Bw0, and the deployed gains K, L (interpolated, plus the rounding
+    coordinates) and Kw. The error row's w term is L (dB Kw + dBw), not L D: the observer (2)
+    subtracts the nominal L (B0 u + Bw0 w_hat), and B0 Kw + Bw0 is not 0 for the deployed Kw.
     """
     n, m, nw = model.n, model.m, model.nw
     if m > MAX_INPUTS:
@@ -143,7 +148,7 @@ def closed_loop_sx(model: SymbolicPlant, parameter: str, names: Sequence[str]) -
     _, A0, B0, Bw0 = model.jacobians(_parameters(model, parameter, names, v, None))
     Kw0 = -ca.mtimes(_pinv(B0), Bw0)
     Kw = Kw0 + block("eps", m, nw) * ca.norm_fro(Kw0)
-    dA, dB = A - A0, B - B0
+    dA, dB, dBw = A - A0, B - B0, Bw - Bw0
     F = ca.blockcat(
         [
             [A + ca.mtimes(B, K), ca.mtimes(B, Kw)],
@@ -154,7 +159,7 @@ def closed_loop_sx(model: SymbolicPlant, parameter: str, names: Sequence[str]) -
         ]
     )
     D = ca.mtimes(B, Kw) + Bw
-    G1 = ca.vertcat(D, ca.mtimes(L, D))
+    G1 = ca.vertcat(D, ca.mtimes(L, ca.mtimes(dB, Kw) + dBw))
     return ca.Function(
         "robust_closed_loop", [q], [ca.densify(ca.vec(F)), ca.densify(ca.vec(G1))], {"cse": True}
     )
@@ -185,7 +190,8 @@ def _functions(
         )
     lay = Layout(model.n, model.m, model.nw, len(names))
     fun = closed_loop_sx(model, parameter, names)
-    return Functions(model, lay, BoxFunction(fun, vary=tuple(range(lay.varying))))
+    box = BoxFunction(fun, vary=tuple(range(lay.varying)), second=tuple(range(1 + lay.d)))
+    return Functions(model, lay, box)
 
 
 def functions(problem: RobustProblem) -> Functions:
@@ -193,3 +199,40 @@ def functions(problem: RobustProblem) -> Functions:
     return _functions(
         problem.source, problem.source_sha256, problem.values, problem.parameter, problem.names
     )
+
+
+#: The float pinv's relative error is taken as at most KW_SAFETY cond(B0) u (u = 2^-53; LAPACK's
+#: SVD and the products, a generous constant for the small m of a model).
+KW_SAFETY = 1024.0
+
+
+@dataclass(frozen=True)
+class KwCheck:
+    """How the deployed Kw's allowance KW_RTOL was checked: the largest cond(B0) at the grid
+    points and the intervals' midpoints, and whether KW_SAFETY cond(B0) u stays within KW_RTOL
+    there (between those points it is assumed, as the note says)."""
+
+    cond: float
+    covered: bool
+
+    def note(self) -> str:
+        est = KW_SAFETY * self.cond * 2.0**-53
+        verdict = "within" if self.covered else "NOT within"
+        return (
+            f"the deployed Kw (-pinv(B0) Bw0 in floats) is taken within KW_RTOL = {KW_RTOL:g} "
+            f"||Kw|| of the exact one: cond(B0) <= {self.cond:.4g} at the grid points and the "
+            f"intervals' midpoints, so its error estimate {est:.2g} is {verdict} KW_RTOL there "
+            f"(assumed between them)"
+        )
+
+
+def check_kw(problem: RobustProblem) -> KwCheck:
+    """cond(B0) of the nominal model at the grid points and the intervals' midpoints."""
+    model = functions(problem).model
+    g = problem.grid
+    v = np.concatenate([g, 0.5 * (g[:-1] + g[1:])])
+    _, B, _ = model.linearize_many(**{problem.parameter: v})
+    with np.errstate(all="ignore"):
+        cond = float(np.max(np.linalg.cond(B)))
+    ok = math.isfinite(cond) and KW_SAFETY * cond * 2.0**-53 <= KW_RTOL
+    return KwCheck(cond if math.isfinite(cond) else math.inf, ok)
