@@ -18,6 +18,7 @@ from numpy.typing import ArrayLike, NDArray
 from .certify import Certificate
 from .design import Design
 from .disturbances import AnyDisturbance, as_disturbance
+from .envelope import late_state_ratio, transient_end
 from .errors import InputError, SolverError, option
 from .limits import Limits
 from .plant import as_matrix
@@ -92,9 +93,11 @@ class Trajectory:
 
         * ||e(t)|| must stay inside the whole envelope of eq. (8) (transient included);
         * ||x(t)|| must stay inside the certificate's state envelope (transient included), and,
-          once transients have passed, inside the ultimate ``state_bound``. By default the
-          transient ends when the envelope is within 1 % of the ultimate bound (not evaluated
-          when that bound is 0, i.e. alpha = 0).
+          once transients have passed, inside the ultimate ``state_bound`` (where the envelope
+          is still above it, inside the envelope). By default the transient ends when the
+          envelope stays within 1 % of the ultimate bound from then on
+          (:func:`qfi_opt.envelope.transient_end`; not evaluated when that bound is 0, i.e.
+          alpha = 0).
 
         Integration error is allowed for as a slack of CHECK_RTOL times the signal's size.
         """
@@ -109,14 +112,8 @@ class Trajectory:
         envx = c.state_envelope(self.t, self.x[0], self.e[0])
         state_env_ratio = float(np.max(x_norm / (envx + x_slack)))
         if transient is None:
-            close = envx <= 1.01 * c.state_bound
-            transient = (
-                float(self.t[np.argmax(close)]) if c.state_bound > 0 and close.any() else math.inf
-            )
-        late = self.t >= transient
-        state_ratio = (
-            float(np.max(x_norm[late]) / (c.state_bound + x_slack)) if late.any() else math.nan
-        )
+            transient = transient_end(self.t, envx, c.state_bound)
+        state_ratio = late_state_ratio(self.t, x_norm, envx, c.state_bound, transient, x_slack)
         reasons = []
         if not self.compensate:
             reasons.append("baseline loop u = K x: the certificate is about the QFI law")

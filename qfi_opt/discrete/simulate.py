@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..disturbances import AnyDisturbance, as_disturbance
+from ..envelope import late_state_ratio, transient_end
 from ..errors import InputError, SolverError
 from ..plant import as_matrix
 from ..simulate import ATOL, CHECK_RTOL, RTOL, output_grid
@@ -100,14 +101,8 @@ class SampledTrajectory:
         env_x = c.state_envelope(self.t, self.x_k[0], self.e_k[0])
         state_env_ratio = float(np.max(x_norm / (env_x + x_slack)))
         if transient is None:
-            close = env_x <= 1.01 * c.state_bound
-            transient = (
-                float(self.t[np.argmax(close)]) if c.state_bound > 0 and close.any() else math.inf
-            )
-        late = self.t >= transient
-        state_ratio = (
-            float(np.max(x_norm[late]) / (c.state_bound + x_slack)) if late.any() else math.nan
-        )
+            transient = transient_end(self.t, env_x, c.state_bound)
+        state_ratio = late_state_ratio(self.t, x_norm, env_x, c.state_bound, transient, x_slack)
         reasons = []
         if alpha_used is None:
             reasons.append("the disturbance's alpha is unknown")
