@@ -405,9 +405,11 @@ class ScheduledTrajectory:
 def _wind_rate_bound(
     schedule: Schedule, v_w: float, profile: Disturbance, v_rate: float | None
 ) -> float | None:
-    """A proven bound on sup ||dw/dt|| for w = g(v(t)) s(t), g(v) = crosswind(v_w; v):
-    ||dw/dt|| <= sup|g'| sup|dv/dt| sup|s| + sup|g| sup|s'|, with sup|g|, sup|g'| over the scheduled
-    range by interval evaluation of the model's CasADi expressions (None if not available)."""
+    """A proven bound on sup ||dw/dt|| for w = g(v(t)) * a s(t), g(v) = crosswind(v_w; v) and
+    the profile a s(t) (amplitude a, channel by channel): with ||g * a|| <= ||g|| max|a_i|,
+    ||dw/dt|| <= max|a_i| (sup||g'|| sup|dv/dt| sup|s| + sup||g|| sup|s'|), sup||g||, sup||g'||
+    over the scheduled range by interval evaluation of the model's CasADi expressions (None if
+    not available)."""
     from .errors import ModelError
     from .interval import IntervalFunction
 
@@ -432,8 +434,24 @@ def _wind_rate_bound(
         return None
     G0 = float(np.sqrt(np.square(np.maximum(np.abs(g_lo), np.abs(g_hi)).max(axis=0)).sum()))
     G1 = float(np.sqrt(np.square(np.maximum(np.abs(d_lo), np.abs(d_hi)).max(axis=0)).sum()))
-    bound = (G1 * v_rate * profile.max_shape() + G0 * profile.max_rate()) * (1 + 1e-9)
+    amp = float(np.max(np.abs(profile.amplitude)))
+    bound = amp * (G1 * v_rate * profile.max_shape() + G0 * profile.max_rate()) * (1 + 1e-9)
     return bound if math.isfinite(bound) else None
+
+
+def _check_wind_profile(profile: Any, nw: int) -> None:
+    """A wind profile is a library Disturbance (amplitude and proven rates) of 1 or nw channels."""
+    if profile is None:
+        return
+    if not isinstance(profile, Disturbance):
+        raise InputError(
+            "wind_profile must be a qfi_opt.disturbances profile (Constant, SmoothStep, Ramp, "
+            f"Sinusoid, Gust); got {type(profile).__name__}"
+        )
+    if profile.nw not in (1, nw):
+        raise InputError(
+            f"wind_profile has {profile.nw} channels; the plant has nw = {nw} (give 1 or {nw})"
+        )
 
 
 def simulate_scheduled(
@@ -458,12 +476,15 @@ def simulate_scheduled(
 
     The disturbance is ``w`` (a function of t) or, for a model with a ``crosswind`` function,
     the crosswind of speed ``wind_speed`` whose force follows ``wind_profile`` (a library
-    disturbance of amplitude 1; default: constant): w = F_w(t) / (m v(t)).
+    disturbance, e.g. ``Gust(np.ones(1), duration=2)``, that scales the force channel by channel;
+    default: constant 1): w = F_w(t) / (m v(t)) times the profile. ``alpha`` of the result is
+    proven for the profile as given, its amplitude included.
     """
     if not isinstance(schedule, Schedule):
         raise InputError(f"simulate_scheduled needs a Schedule; got {type(schedule).__name__}")
     model = schedule.model
     n, m, nw = model.n, model.m, model.nw
+    _check_wind_profile(wind_profile, nw)
     t_grid = output_grid(t_final, dt, whole_steps=True)
     vfun = speed
     v_samples = np.asarray([float(vfun(tk)) for tk in t_grid])
