@@ -50,8 +50,17 @@ def signed_gain(K: Array, sign: str) -> Array:
     return np.array(K if sign == "paper" else -np.asarray(K), dtype=np.float64)
 
 
-#: The Riccati residual ||A'P + PA - P B R^-1 B'P + Q|| / (1 + ||Q|| + ||A'P||) must be below this.
+#: The Riccati residual ||A'P + PA - P B R^-1 B'P + Q|| / (1 + ||Q|| + ||A'P||) must be below this
+#: (the batched fast path; a plant that fails it is recomputed by :func:`lqr`).
 RICCATI_RTOL = 1e-8
+#: :func:`lqr`: after Newton-Kleinman refinement, the normalised residual (see
+#: :func:`riccati_residual`) may exceed RICCATI_RTOL by what rounding explains on a problem of
+#: this size and conditioning, RICCATI_ROUNDING n u cond(P) (u the unit roundoff; measured: the
+#: refined residual of random plants of 30 states is 1-4 u cond(P)), but never RICCATI_MAX.
+RICCATI_ROUNDING = 8.0
+RICCATI_MAX = 1e-6
+#: At most this many Newton-Kleinman steps refine the Riccati solution of scipy.
+NEWTON_STEPS = 4
 
 
 @dataclass(frozen=True, eq=False)
@@ -202,28 +211,66 @@ def _max_real(M: Array) -> float:
     return float(np.max(np.linalg.eigvals(M).real))
 
 
+def riccati_residual(A: Array, S: Array, Q: Array, P: Array) -> float:
+    """The normalised residual of the Riccati equation A'P + PA - P S P + Q = 0 (S = B R^-1 B'):
+    ||A'P + PA - P S P + Q||_F / (||Q||_F + 2 ||A'P||_F + ||P S P||_F), a backward error that
+    does not depend on the scaling of the plant (inf when P is not finite)."""
+    if not np.all(np.isfinite(P)):
+        return float("inf")
+    AtP, PSP = A.T @ P, P @ S @ P
+    scale = np.linalg.norm(Q) + 2.0 * np.linalg.norm(AtP) + np.linalg.norm(PSP)
+    res = float(np.linalg.norm(AtP + AtP.T - PSP + Q))
+    return res / scale if scale > 0 else res
+
+
+def _newton_kleinman(A: Array, B: Array, Q: Array, R: Array, P: Array) -> tuple[Array, float]:
+    """Refine a Riccati solution by Newton-Kleinman steps (Kleinman, IEEE TAC 13, 1968):
+    P+ solves (A - B K)'P+ + P+ (A - B K) = -(Q + K'R K), K = R^-1 B'P, while A - B K is
+    Hurwitz and the residual decreases. Returns P and its normalised residual."""
+    S = B @ np.linalg.solve(R, B.T)
+    best = riccati_residual(A, S, Q, P)
+    for _ in range(NEWTON_STEPS):
+        K = np.linalg.solve(R, B.T @ P)
+        Acl = A - B @ K
+        if not (np.isfinite(best) and _max_real(Acl) < 0):
+            break
+        with np.errstate(all="ignore"):
+            X = scipy.linalg.solve_continuous_lyapunov(Acl.T, -(Q + K.T @ R @ K))
+        X = 0.5 * (X + X.T)
+        r = riccati_residual(A, S, Q, X)
+        if not r < best:
+            break
+        P, best = X, r
+    return P, best
+
+
 def lqr(A: Array, B: Array, Q: Array, R: Array) -> tuple[Array, Array]:
     """LQR gain in the paper's convention u = K x: K = -R^-1 B'P with P from the Riccati equation.
 
-    The answer is checked: P symmetric positive semidefinite, Riccati residual below
-    :data:`RICCATI_RTOL`, A + B K Hurwitz.
+    scipy's solution is refined by Newton-Kleinman steps, then checked: the normalised residual
+    (:func:`riccati_residual`) within what rounding explains (:data:`RICCATI_RTOL`, or
+    :data:`RICCATI_ROUNDING` n u cond(P) on an ill-conditioned problem, never above
+    :data:`RICCATI_MAX`), A + B K Hurwitz.
     """
     try:
-        P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+        with np.errstate(all="ignore"):
+            P = scipy.linalg.solve_continuous_are(A, B, Q, R)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise InfeasibleError(
             f"the LQR Riccati equation has no stabilizing solution ({exc}); (Q, A) may have "
             f"unobservable modes on the imaginary axis: make Q positive definite"
         ) from None
-    P = 0.5 * (P + P.T)
-    K = -np.linalg.solve(R, B.T @ P)
-    res = A.T @ P + P @ A - P @ B @ np.linalg.solve(R, B.T @ P) + Q
-    scale = 1.0 + np.linalg.norm(Q) + np.linalg.norm(A.T @ P)
-    if not np.all(np.isfinite(P)) or np.linalg.norm(res) > RICCATI_RTOL * scale:
+    P, res = _newton_kleinman(A, B, Q, R, 0.5 * (P + P.T))
+    cond = float(np.linalg.cond(P)) if np.all(np.isfinite(P)) else float("inf")
+    unit = float(np.finfo(np.float64).eps) / 2
+    tol = min(RICCATI_MAX, max(RICCATI_RTOL, RICCATI_ROUNDING * A.shape[0] * unit * cond))
+    if not res <= tol:
         raise InfeasibleError(
-            f"the LQR Riccati solution does not verify (relative residual "
-            f"{np.linalg.norm(res) / scale:.2g}); make Q positive definite or rescale the plant"
+            f"the LQR Riccati solution does not verify (relative residual {res:.2g} after "
+            f"Newton refinement, above {tol:.2g} for cond(P) = {cond:.2g}); make Q positive "
+            f"definite or rescale the plant"
         )
+    K = -np.linalg.solve(R, B.T @ P)
     if _max_real(A + B @ K) >= 0:
         raise InfeasibleError(
             "the LQR gain does not stabilize A + B K; (Q, A) has unobservable unstable modes: "
