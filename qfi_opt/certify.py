@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from . import lmi
 from .design import Design
 from .errors import InfeasibleError, InputError, SolverError, option
+from .exact_matching import in_range_exactly, residual_is_rounding, residual_is_zero
 from .verify import (
     TINY,
     Enclosure,
@@ -920,17 +921,41 @@ class Certificate:
 
 
 def _residual_is_zero(design: Design) -> bool:
-    """B Kw + Bw = 0 exactly for the float matrices (rational arithmetic; small matrices)."""
-    from fractions import Fraction
-
+    """B Kw + Bw = 0 exactly for the float matrices (rational arithmetic)."""
     p = design.plant
-    B = [[Fraction(x) for x in row] for row in p.B.tolist()]
-    Kw = [[Fraction(x) for x in row] for row in design.Kw.tolist()]
-    for i in range(p.n):
-        for j in range(p.nw):
-            if sum((B[i][k] * Kw[k][j] for k in range(p.m)), Fraction(p.Bw[i, j])) != 0:
-                return False
-    return True
+    return residual_is_zero(p.B, design.Kw, p.Bw)
+
+
+def _residual_bounds(
+    design: Design, bounds: dict[str, float], residual_gain: float, w_max: float | None
+) -> tuple[dict[str, float], list[str]]:
+    """The state bounds with the effect of the matching residual r = B Kw + Bw (Theorem 2 (b)
+    needs r = 0): included when w_max is given; stated when r is proven rounding
+    (:func:`qfi_opt.exact_matching.residual_is_rounding`); otherwise no bound without w_max."""
+    p = design.plant
+    if w_max is not None:
+        extra = _times(w_max, residual_gain)
+        return {k: (v + extra) * _UP for k, v in bounds.items()}, [
+            f"the state bounds include {extra:.3g} for the residual of B Kw + Bw "
+            f"under ||w|| <= w_max = {w_max:g}"
+        ]
+    exact_kw = in_range_exactly(p.B, p.Bw)
+    if residual_is_rounding(p.B, design.Kw, p.Bw):
+        where = "an exact Kw exists" if exact_kw else "Bw is in the range of B only to rounding"
+        return bounds, [
+            f"the state bounds hold up to {residual_gain:.3g} * sup||w||: the float gains "
+            f"meet B Kw + Bw = 0 only to rounding ({where}; give {option('w_max')} to include it)"
+        ]
+    why = (
+        "the float Kw's residual exceeds what rounding explains, although an exact Kw exists"
+        if exact_kw
+        else "Bw is not in the range of B"
+    )
+    return {k: math.inf for k in bounds}, [
+        f"the disturbance is matched only to a relative residual "
+        f"{design.matching_residual:.3g}, more than rounding ({why}): x depends on w itself, "
+        f"so the state bound needs {option('w_max')}"
+    ]
 
 
 def _times(alpha: float, gain: float) -> float:
@@ -1064,18 +1089,8 @@ def certify(
     # claim: added to every state bound when w_max is given, stated otherwise.
     residual_gain = 0.0 if _residual_is_zero(design) else float(arr.mismatch_gain[0])
     if design.matched and residual_gain > 0:
-        if w_max is not None:
-            extra = _times(w_max, residual_gain)
-            bounds = {k: (v + extra) * _UP for k, v in bounds.items()}
-            notes.append(
-                f"the state bounds include {extra:.3g} for the rounding residual of B Kw + Bw "
-                f"under ||w|| <= w_max = {w_max:g}"
-            )
-        else:
-            notes.append(
-                f"the state bounds hold up to {residual_gain:.3g} * sup||w||: the float gains "
-                f"meet B Kw + Bw = 0 only to rounding (give {option('w_max')} to include it)"
-            )
+        bounds, more = _residual_bounds(design, bounds, residual_gain, w_max)
+        notes += more
     if not obs.verified:
         notes.append("no (M, beta) of -L Bw verified")
     if not cl.verified:

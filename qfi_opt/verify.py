@@ -192,9 +192,17 @@ def max_eig_upper(S: Enclosure | ArrayLike) -> Array:
 
 
 def norm2_upper(S: Enclosure | ArrayLike) -> Array:
-    """A proven upper bound on the spectral norm of every matrix in S (by the Frobenius norm)."""
+    """A proven upper bound on the spectral norm of every matrix in S (by the Frobenius norm).
+
+    The entries are scaled by their largest magnitude s before squaring (||S||_F = s ||S / s||_F),
+    so that squares of tiny entries (below ~1e-154) do not underflow to 0; the scaling's roundings
+    are in the inflation.
+    """
     e = _enc(S)
-    with np.errstate(over="ignore", invalid="ignore"):
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         big = np.abs(e.mid) + e.rad
-        out = _up(np.sqrt(np.square(big).sum(axis=(-2, -1))), 2 * big.shape[-1] * big.shape[-2] + 4)
+        s = big.max(axis=(-2, -1), keepdims=True, initial=0.0)
+        scaled = np.where(s > 0, big / np.where(s > 0, s, 1.0), 0.0)
+        frob = np.sqrt(np.square(scaled).sum(axis=(-2, -1))) * s[..., 0, 0]
+        out = _up(frob, 2 * big.shape[-1] * big.shape[-2] + 8)
     return np.where(np.isnan(out), np.inf, out)

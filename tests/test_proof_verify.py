@@ -269,7 +269,18 @@ def test_non_finite_enclosures_claim_nothing():
         assert not is_positive_definite(np.array([[1.0, bad], [bad, 1.0]]))
     big = Enclosure(np.eye(2), np.full((2, 2), 1e300))  # the radius' square overflows
     assert not is_positive_definite(big)
-    assert norm2_upper(big) == np.inf
+    # the Frobenius norm is 2e300 (+1): scaled before squaring, the bound stays finite and sound
+    assert 2e300 <= norm2_upper(big) <= 2.0000001e300
+    assert norm2_upper(Enclosure(np.eye(2), np.full((2, 2), 1e308))) == np.inf  # 2e308 overflows
+
+
+def test_norm_of_tiny_matrices_does_not_underflow():
+    """Squares of entries below ~1e-154 underflow: ||[3e-209, 4e-209]|| used to be bounded by
+    1e-290, below its true value 5e-209."""
+    for scale in (1e-160, 1e-209, 1e-300, 5e-324):
+        S = np.array([[3.0, 4.0]]) * scale
+        true = float(np.hypot(S[0, 0], S[0, 1]))
+        assert true <= norm2_upper(S) <= 1.0000001 * true + 1e-290
 
 
 # --- enclosure arithmetic against the exact hull --------------------------------------------------

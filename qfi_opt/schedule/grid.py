@@ -29,7 +29,7 @@ from ..symbolic import SymbolicPlant
 from .core import Schedule, _Draft
 from .enclosure import _PlantIntervals
 from .intervals import _certify_intervals
-from .matching import _check_matching_between
+from .matching import _check_matching_between, withdraw_unmatched_points
 from .time_varying import time_varying_certificate
 
 Array = NDArray[np.float64]
@@ -297,7 +297,7 @@ def schedule(
     K = _state_feedback(A, B, Qm, Rm, opts, [f"{parameter} = {v:g}" for v in g])
     L = _observer_gains(A, B, Bw, K, observer, opts)
     report(0.25, "gains designed")
-    pts = certify_arrays(A, B, Bw, K, Kw, L, search=search)
+    pts, _ = withdraw_unmatched_points(certify_arrays(A, B, Bw, K, Kw, L, search=search), B, Kw, Bw)
     report(0.55, "grid points certified")
     draft = _Draft(g, K, L, pts, observer, plant.n, plant.nw)
     pi = _PlantIntervals.build(plant, parameter)

@@ -14,6 +14,8 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from ..certify import CertificateArrays
+from ..exact_matching import residual_is_rounding
 from ..plant import MATCH_RTOL
 from ..symbolic import SymbolicPlant
 from ..verify import Enclosure, exact, norm2_upper
@@ -111,6 +113,32 @@ def _proven_on_intervals(pi: _PlantIntervals, grid: Array) -> NDArray[np.bool_]:
         a, b = edges[:, :-1].ravel(), edges[:, 1:].ravel()
         proven[todo] = _matching_proven(pi, a, b).reshape(todo.size, split).all(axis=1)
     return proven
+
+
+def withdraw_unmatched_points(
+    pts: CertificateArrays, B: Array, Kw: Array, Bw: Array
+) -> tuple[CertificateArrays, NDArray[np.bool_]]:
+    """The grid points' certificates with no state bound where the residual B Kw + Bw of the
+    float matrices is not proven rounding (:func:`qfi_opt.exact_matching.residual_is_rounding`):
+    a genuine mismatch below MATCH_RTOL couples w itself into x (Theorem 2 (b) fails). Returns
+    the certificates and the mask of the points withdrawn."""
+    bad = np.array(
+        [not residual_is_rounding(B[k], Kw[k], Bw[k]) for k in range(B.shape[0])], dtype=bool
+    )
+    if not bad.any():
+        return pts, bad
+
+    def inf_at(a: Array) -> Array:
+        return np.where(bad, math.inf, a)
+
+    ell = dataclasses.replace(pts.ellipsoid, gain=inf_at(pts.ellipsoid.gain))
+    out = dataclasses.replace(
+        pts,
+        cascade_gain=inf_at(pts.cascade_gain),
+        state_l1_gain=inf_at(pts.state_l1_gain),
+        ellipsoid=ell,
+    )
+    return out, bad
 
 
 def _sampled_residuals(
