@@ -29,6 +29,7 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from . import lmi
+from .arguments import checked, optional, real
 from .design import Design
 from .errors import InfeasibleError, InputError, SolverError, option
 from .exact_matching import in_range_exactly, residual_is_rounding, residual_is_zero
@@ -990,6 +991,7 @@ def certify(
     ellipsoid: bool = ...,
     tight: bool = ...,
 ) -> DiscreteScheduleCertificate: ...
+@checked(alpha=real, w_max=optional(real))
 def certify(
     design: Any,
     *,

@@ -17,6 +17,7 @@ import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from . import lmi
+from .arguments import checked, matrix, one_of, optional, real
 from .errors import InfeasibleError, InputError, option
 from .plant import (
     AssumptionCheck,
@@ -236,7 +237,7 @@ def _newton_kleinman(A: Array, B: Array, Q: Array, R: Array, P: Array) -> tuple[
             break
         with np.errstate(all="ignore"):
             X = scipy.linalg.solve_continuous_lyapunov(Acl.T, -(Q + K.T @ R @ K))
-        X = 0.5 * (X + X.T)
+        X = np.asarray(0.5 * (X + X.T), dtype=np.float64)
         r = riccati_residual(A, S, Q, X)
         if not r < best:
             break
@@ -260,7 +261,7 @@ def lqr(A: Array, B: Array, Q: Array, R: Array) -> tuple[Array, Array]:
             f"the LQR Riccati equation has no stabilizing solution ({exc}); (Q, A) may have "
             f"unobservable modes on the imaginary axis: make Q positive definite"
         ) from None
-    P, res = _newton_kleinman(A, B, Q, R, 0.5 * (P + P.T))
+    P, res = _newton_kleinman(A, B, Q, R, np.asarray(0.5 * (P + P.T), dtype=np.float64))
     cond = float(np.linalg.cond(P)) if np.all(np.isfinite(P)) else float("inf")
     unit = float(np.finfo(np.float64).eps) / 2
     tol = min(RICCATI_MAX, max(RICCATI_RTOL, RICCATI_ROUNDING * A.shape[0] * unit * cond))
@@ -270,7 +271,7 @@ def lqr(A: Array, B: Array, Q: Array, R: Array) -> tuple[Array, Array]:
             f"Newton refinement, above {tol:.2g} for cond(P) = {cond:.2g}); make Q positive "
             f"definite or rescale the plant"
         )
-    K = -np.linalg.solve(R, B.T @ P)
+    K = np.asarray(-np.linalg.solve(R, B.T @ P), dtype=np.float64)
     if _max_real(A + B @ K) >= 0:
         raise InfeasibleError(
             "the LQR gain does not stabilize A + B K; (Q, A) has unobservable unstable modes: "
@@ -426,6 +427,16 @@ def _check_given(plant: LinearPlant, K: Array | None, L: Array | None) -> None:
         )
 
 
+@checked(
+    Q=optional(matrix),
+    R=optional(matrix),
+    K=optional(matrix),
+    L=optional(matrix),
+    K_method=one_of("lqr", "lmi"),
+    state_decay=optional(real),
+    observer_decay=optional(real),
+    max_observer_gain=optional(real),
+)
 def design(
     plant: LinearPlant | Any,
     *,

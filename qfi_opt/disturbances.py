@@ -523,14 +523,23 @@ def parse_disturbance(spec: str, plant: Any) -> AnyDisturbance:
     positional: list[float] = []
     for item in filter(None, (s.strip() for s in rest.split(","))):
         key, sep, val = item.partition("=")
+        name = key.strip().lower()
         try:
-            if sep:
-                args[key.strip().lower()] = float(val)
-            else:
-                positional.append(float(key))
+            number = float(val if sep else key)
         except ValueError:
             raise InputError(f"disturbance {spec!r}: {item!r} is not NAME=NUMBER") from None
-    if positional and "amp" not in args:
+        if sep and name in args:
+            raise InputError(f"disturbance {spec!r} gives {name} twice; give each setting once")
+        if sep:
+            args[name] = number
+        else:
+            positional.append(number)
+    if len(positional) > 1 or (positional and "amp" in args):
+        raise InputError(
+            f"disturbance {spec!r} gives the amplitude {len(positional) + ('amp' in args)} "
+            f"times; give one number (e.g. constant:1) or NAME=NUMBER settings"
+        )
+    if positional:
         args["amp"] = positional[0]
 
     def take(*allowed: str) -> dict[str, float]:

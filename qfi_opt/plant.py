@@ -15,6 +15,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
+from .arguments import real_array
 from .errors import AssumptionError, InputError, option
 
 if TYPE_CHECKING:
@@ -44,10 +45,7 @@ def as_matrix(value: ArrayLike, name: str, shape: tuple[int | None, int | None])
     A number is read as a 1 x 1 matrix; a flat list as a column when the expected shape has
     one column. ``None`` in ``shape`` accepts any size along that axis.
     """
-    try:
-        arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{name} must be a matrix of numbers; could not read it ({exc})") from None
+    arr = np.array(real_array(value, name), dtype=np.float64)  # complex, text, ragged: refused
     if arr.ndim == 0:
         arr = arr.reshape(1, 1)
     elif arr.ndim == 1 and shape[1] == 1:
@@ -74,10 +72,7 @@ def _flat_column(value: ArrayLike, name: str, n: int, kind: str) -> ArrayLike:
 
     For n = 1 a flat list is the plant's one row (as :func:`as_matrix` reads it).
     """
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        return value  # as_matrix says what is wrong with it
+    arr = real_array(value, name)
     if arr.ndim != 1 or n == 1:
         return value
     if arr.size != n:

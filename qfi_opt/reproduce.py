@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .arguments import checked, path, real
 from .design import Design, design
 from .disturbances import Constant, crosswind
 from .figures import plot_responses
@@ -358,6 +359,7 @@ def _markdown(rows: list[Row]) -> str:
     return "\n".join(lines) + "\n"
 
 
+@checked(out=path, dt=real)
 def reproduce(out: str | Path, *, dt: float = 0.01, force: bool = False) -> list[Row]:
     """Write Figs. 2, 3 and 5 (PNG) and the table (``table.json``, ``table.md``) to ``out``."""
     with atomic_dir(out, force=force) as tmp:

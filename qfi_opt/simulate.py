@@ -15,6 +15,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .arguments import checked, matrix, optional, real, tolerance
 from .certify import Certificate
 from .design import Design
 from .disturbances import AnyDisturbance, as_disturbance
@@ -227,6 +228,14 @@ def output_grid(t_final: float, dt: float, *, whole_steps: bool = False) -> Arra
     return grid
 
 
+@checked(
+    x0=matrix,
+    w_hat0=optional(matrix),
+    t_final=real,
+    dt=real,
+    rtol=tolerance,
+    atol=optional(tolerance),
+)
 def simulate(
     design: Design,
     *,

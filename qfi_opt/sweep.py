@@ -22,6 +22,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .arguments import checked, function, instance, matrix, one_of, optional, points, real
 from .disturbances import (
     AnyDisturbance,
     Constant,
@@ -223,6 +224,15 @@ def _exact(
     return Z
 
 
+@checked(
+    schedule=instance(Schedule, what="a Schedule (qfi_opt.schedule)"),
+    v=points,
+    x0=matrix,
+    w_hat0=optional(matrix),
+    t_final=real,
+    dt=real,
+    method=one_of("auto", "exact", "integrator"),
+)
 def simulate_batch(
     schedule: Schedule,
     *,
@@ -454,6 +464,13 @@ def _check_wind_profile(profile: Any, nw: int) -> None:
         )
 
 
+@checked(
+    speed=function,
+    x0=matrix,
+    t_final=real,
+    dt=real,
+    wind_speed=optional(real),
+)
 def simulate_scheduled(
     schedule: Schedule,
     *,

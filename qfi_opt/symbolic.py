@@ -43,6 +43,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .arguments import checked, path
 from .errors import InputError, ModelError
 from .plant import LinearPlant, as_matrix
 
@@ -500,6 +501,7 @@ def _linear_module(data: Mapping[str, Any], path: Path) -> ModuleType:
     return module
 
 
+@checked(name_or_path=path)
 def load_model(name_or_path: str | Path, **params: Any) -> SymbolicPlant:
     """Load a built-in model by name, a model ``.py`` file, or a ``.json``/``.toml`` plant file.
 
@@ -509,6 +511,9 @@ def load_model(name_or_path: str | Path, **params: Any) -> SymbolicPlant:
     >>> plant.parameters["v"]
     20.0
     """
+    for key, val in params.items():  # numpy would read True as 1 and 1+0j as 1
+        if isinstance(val, bool | np.bool_ | complex | np.complexfloating) or val is None:
+            raise InputError(f"parameter {key} must be a number; got {val!r}")
     text = str(name_or_path)
     path = Path(text)
     is_file_like = path.suffix.lower() in (".py", ".json", ".toml") or "/" in text or "\\" in text

@@ -44,6 +44,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
+from .arguments import checked, one_of, optional, real, sequence
 from .certify import Certificate
 from .design import Design
 from .disturbances import RateSamples, _norm_up
@@ -260,6 +261,13 @@ def _build(H: Array, t: Array, alpha: float, kind: str) -> WorstCase:
     )
 
 
+@checked(
+    designs_or_certificates=sequence,
+    alpha=optional(real),
+    t_final=real,
+    target=one_of("error", "state"),
+    dt=optional(real),
+)
 def worst_case_disturbances(
     designs_or_certificates: Sequence[Design | Certificate],
     *,
@@ -280,6 +288,7 @@ def worst_case_disturbances(
     return tuple(_build(H[k], t, a, target) for k, (_, a) in enumerate(pairs))
 
 
+@checked(alpha=optional(real), t_final=real, target=one_of("error", "state"), dt=optional(real))
 def worst_case_disturbance(
     design_or_certificate: Design | Certificate,
     *,

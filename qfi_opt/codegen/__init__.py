@@ -25,6 +25,7 @@ from typing import Any
 import jinja2
 import numpy as np
 
+from ..arguments import checked, optional, path, real
 from ..discrete import DiscreteCertificate, DiscreteDesign, DiscreteSchedule
 from ..discrete.scheduled import DiscreteScheduleCertificate
 from ..errors import InputError
@@ -255,6 +256,7 @@ def _check_certificate(
         )
 
 
+@checked(out=path, alpha=real, w_max=optional(real))
 def codegen(
     controller: DiscreteDesign | DiscreteSchedule,
     out: str | Path,

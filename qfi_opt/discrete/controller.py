@@ -66,6 +66,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
+from ..arguments import checked, real
 from ..design import Design
 from ..errors import InputError
 from ..limits import Limits
@@ -549,6 +550,7 @@ def discretize(
 def discretize(
     design_or_schedule: Schedule, *, dt: float, method: str = ..., limits: Limits | None = ...
 ) -> DiscreteSchedule: ...
+@checked(dt=real)
 def discretize(
     design_or_schedule: Design | Schedule,
     *,

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from ..arguments import checked, real
 from ..certify import Certificate
 from ..errors import InputError
 from ..limits import Limits
@@ -91,6 +92,7 @@ def _continuous(c: Certificate, lim: Limits, w_max: float) -> InputRegion:
     )
 
 
+@checked(w_max=real)
 def input_region(certificate: Any, limits: Limits, *, w_max: float) -> InputRegion:
     """The region where the limits are never reached, for a certificate and ||w|| <= w_max.
 

@@ -20,6 +20,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ..arguments import PLUGINS, checked, integer, matrix, one_of, optional, real, tolerance
 from ..disturbances import AnyDisturbance, as_disturbance
 from ..envelope import late_state_ratio, transient_end
 from ..errors import InputError, SolverError
@@ -200,6 +201,15 @@ def _integrator(
         ) from None
 
 
+@checked(
+    x0=matrix,
+    w_hat0=optional(matrix),
+    t_final=real,
+    substeps=integer,
+    plugin=one_of(*PLUGINS),
+    rtol=tolerance,
+    atol=optional(tolerance),
+)
 def simulate_sampled(
     controller: DiscreteDesign | DiscreteSchedule,
     *,

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..arguments import checked, instance
 from ..design import SIGNS
 from ..errors import InputError
 from ..lmi import DELTA
@@ -188,6 +189,7 @@ def _shipped_validator() -> Any:
     return _validator(certificate_schema())
 
 
+@checked(data=instance(dict, what="a certificate (a dict, as read from certificate.json)"))
 def validate_certificate(data: Any, schema: Mapping[str, Any] | None = None) -> None:
     """Check certificate.json's contents against its JSON Schema; raise InputError if it fails.
 

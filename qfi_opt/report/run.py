@@ -14,7 +14,16 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..disturbances import AnyDisturbance, as_disturbance, parse_disturbance
+from ..arguments import checked, grid, instance, integer, matrix, one_of, optional, path, real
+from ..disturbances import (
+    AnyDisturbance,
+    Disturbance,
+    Function_,
+    RateSamples,
+    Samples,
+    as_disturbance,
+    parse_disturbance,
+)
 from ..errors import InputError, option
 from ..output import atomic_dir, check_target, jsonable
 from ..schedule import Schedule, schedule
@@ -346,6 +355,37 @@ def _finish(
 
 
 # --- the entry function ---------------------------------------------------------------------------
+#: What a report's disturbance may be.
+DISTURBANCE_KINDS = (
+    "a disturbance spec such as 'gust:amp=1,duration=2', a qfi_opt.disturbances object or a "
+    "list of them"
+)
+
+
+@checked(
+    speeds=grid,
+    alpha=real,
+    out=path,
+    disturbance=instance(
+        str, Disturbance, Samples, RateSamples, Function_, list, tuple, what=DISTURBANCE_KINDS
+    ),
+    parameter=instance(str, what="the name of a parameter"),
+    t_final=real,
+    dt=real,
+    x0=optional(matrix),
+    Q=optional(matrix),
+    R=optional(matrix),
+    observer=one_of("scheduled", "constant"),
+    observer_decay=optional(real),
+    K_method=one_of("lqr", "lmi"),
+    state_decay=optional(real),
+    max_observer_gain=optional(real),
+    depth=integer,
+    search=one_of("coarse", "full"),
+    rate_bound=optional(real),
+    w_max=optional(real),
+    dt_controller=optional(real),
+)
 def report(
     model: SymbolicPlant | str | Path,
     speeds: ArrayLike,

@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .. import lmi
+from ..arguments import checked, grid, instance, integer, matrix, one_of, optional, real
 from ..certify import certify_arrays
 from ..design import check_weight, lqr_many
 from ..errors import AssumptionError, InfeasibleError, InputError, option
@@ -207,6 +208,22 @@ def _observer_gains(
     return np.broadcast_to(L, (N, nw, n)).copy()
 
 
+@checked(
+    parameter=instance(str, what="the name of a parameter"),
+    grid=grid,
+    Q=optional(matrix),
+    R=optional(matrix),
+    alpha=optional(real),
+    observer=one_of("scheduled", "constant"),
+    K_method=one_of("lqr", "lmi"),
+    state_decay=optional(real),
+    observer_decay=optional(real),
+    max_observer_gain=optional(real),
+    depth=integer,
+    search=one_of("coarse", "full"),
+    rate_bound=optional(real),
+    w_max=optional(real),
+)
 def schedule(
     plant: SymbolicPlant,
     parameter: str,
