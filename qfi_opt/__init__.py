@@ -35,52 +35,144 @@ samples too), ``simulate_sampled(...)``, actuator ``Limits`` and ``input_region(
 ``codegen(...)`` (the C controller).
 """
 
-from . import disturbances as disturbances
-from .certify import Certificate as Certificate
-from .certify import DecayBound as DecayBound
-from .certify import certify as certify
-from .codegen import codegen as codegen
-from .design import Design as Design
-from .design import design as design
-from .discrete import DiscreteCertificate as DiscreteCertificate
-from .discrete import DiscreteDesign as DiscreteDesign
-from .discrete import DiscreteSchedule as DiscreteSchedule
-from .discrete import InputRegion as InputRegion
-from .discrete import discretize as discretize
-from .discrete.region import input_region as input_region
-from .discrete.simulate import SampledTrajectory as SampledTrajectory
-from .discrete.simulate import simulate_sampled as simulate_sampled
-from .errors import AssumptionError as AssumptionError
-from .errors import InfeasibleError as InfeasibleError
-from .errors import InputError as InputError
-from .errors import ModelError as ModelError
-from .errors import QfiError as QfiError
-from .errors import SolverError as SolverError
-from .limits import Limits as Limits
-from .plant import LinearPlant as LinearPlant
-from .report import certificate_schema as certificate_schema
-from .report import report as report
-from .report import validate_certificate as validate_certificate
-from .reproduce import reproduce as reproduce
-from .robust import BoxCertificate as BoxCertificate
-from .robust import RobustCertificate as RobustCertificate
-from .schedule import IntervalCertificate as IntervalCertificate
-from .schedule import Schedule as Schedule
-from .schedule import TimeVaryingCertificate as TimeVaryingCertificate
-from .schedule import schedule as schedule
-from .simulate import EnvelopeCheck as EnvelopeCheck
-from .simulate import Trajectory as Trajectory
-from .simulate import simulate as simulate
-from .sweep import BatchTrajectory as BatchTrajectory
-from .sweep import ScheduledTrajectory as ScheduledTrajectory
-from .sweep import SpeedProfile as SpeedProfile
-from .sweep import simulate_batch as simulate_batch
-from .sweep import simulate_scheduled as simulate_scheduled
-from .symbolic import SymbolicPlant as SymbolicPlant
-from .symbolic import builtin_models as builtin_models
-from .symbolic import load_model as load_model
-from .worst_case import WorstCase as WorstCase
-from .worst_case import worst_case_disturbance as worst_case_disturbance
-from .worst_case import worst_case_disturbances as worst_case_disturbances
+from __future__ import annotations
+
+import importlib
+import sys
+import types
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
+
+#: public name -> (module, attribute; None for the module itself), imported on first use so
+#: that ``import qfi_opt`` (and ``qfi-opt --help``) does not load CasADi, cvxpy or SciPy
+_LAZY: dict[str, tuple[str, str | None]] = {
+    "disturbances": (".disturbances", None),
+    "Certificate": (".certify", "Certificate"),
+    "DecayBound": (".certify", "DecayBound"),
+    "certify": (".certify", "certify"),
+    "codegen": (".codegen", "codegen"),
+    "Design": (".design", "Design"),
+    "design": (".design", "design"),
+    "DiscreteCertificate": (".discrete", "DiscreteCertificate"),
+    "DiscreteDesign": (".discrete", "DiscreteDesign"),
+    "DiscreteSchedule": (".discrete", "DiscreteSchedule"),
+    "InputRegion": (".discrete", "InputRegion"),
+    "discretize": (".discrete", "discretize"),
+    "input_region": (".discrete.region", "input_region"),
+    "SampledTrajectory": (".discrete.simulate", "SampledTrajectory"),
+    "simulate_sampled": (".discrete.simulate", "simulate_sampled"),
+    "AssumptionError": (".errors", "AssumptionError"),
+    "InfeasibleError": (".errors", "InfeasibleError"),
+    "InputError": (".errors", "InputError"),
+    "ModelError": (".errors", "ModelError"),
+    "QfiError": (".errors", "QfiError"),
+    "SolverError": (".errors", "SolverError"),
+    "Limits": (".limits", "Limits"),
+    "LinearPlant": (".plant", "LinearPlant"),
+    "certificate_schema": (".report", "certificate_schema"),
+    "report": (".report", "report"),
+    "validate_certificate": (".report", "validate_certificate"),
+    "reproduce": (".reproduce", "reproduce"),
+    "BoxCertificate": (".robust", "BoxCertificate"),
+    "RobustCertificate": (".robust", "RobustCertificate"),
+    "IntervalCertificate": (".schedule", "IntervalCertificate"),
+    "Schedule": (".schedule", "Schedule"),
+    "TimeVaryingCertificate": (".schedule", "TimeVaryingCertificate"),
+    "schedule": (".schedule", "schedule"),
+    "EnvelopeCheck": (".simulate", "EnvelopeCheck"),
+    "Trajectory": (".simulate", "Trajectory"),
+    "simulate": (".simulate", "simulate"),
+    "BatchTrajectory": (".sweep", "BatchTrajectory"),
+    "ScheduledTrajectory": (".sweep", "ScheduledTrajectory"),
+    "SpeedProfile": (".sweep", "SpeedProfile"),
+    "simulate_batch": (".sweep", "simulate_batch"),
+    "simulate_scheduled": (".sweep", "simulate_scheduled"),
+    "SymbolicPlant": (".symbolic", "SymbolicPlant"),
+    "builtin_models": (".symbolic", "builtin_models"),
+    "load_model": (".symbolic", "load_model"),
+    "WorstCase": (".worst_case", "WorstCase"),
+    "worst_case_disturbance": (".worst_case", "worst_case_disturbance"),
+    "worst_case_disturbances": (".worst_case", "worst_case_disturbances"),
+}
+
+__all__ = sorted([*_LAZY, "__version__"])
+
+
+def __getattr__(name: str) -> Any:
+    """The public names, imported from their modules on first use (PEP 562)."""
+    try:
+        module, attr = _LAZY[name]
+    except KeyError:
+        raise AttributeError(f"module 'qfi_opt' has no attribute {name!r}") from None
+    mod = importlib.import_module(module, __name__)
+    value = mod if attr is None else getattr(mod, attr)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LAZY})
+
+
+class _Package(types.ModuleType):
+    """The package, whose public functions keep their names when a submodule of the same name
+    (``qfi_opt.report``, ``qfi_opt.schedule``, ...) is imported."""
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if isinstance(value, types.ModuleType) and _LAZY.get(name, ("", None))[1] is not None:
+            return  # the import system binding the submodule: the function stays the name
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
+
+
+if TYPE_CHECKING:
+    from . import disturbances as disturbances
+    from .certify import Certificate as Certificate
+    from .certify import DecayBound as DecayBound
+    from .certify import certify as certify
+    from .codegen import codegen as codegen
+    from .design import Design as Design
+    from .design import design as design
+    from .discrete import DiscreteCertificate as DiscreteCertificate
+    from .discrete import DiscreteDesign as DiscreteDesign
+    from .discrete import DiscreteSchedule as DiscreteSchedule
+    from .discrete import InputRegion as InputRegion
+    from .discrete import discretize as discretize
+    from .discrete.region import input_region as input_region
+    from .discrete.simulate import SampledTrajectory as SampledTrajectory
+    from .discrete.simulate import simulate_sampled as simulate_sampled
+    from .errors import AssumptionError as AssumptionError
+    from .errors import InfeasibleError as InfeasibleError
+    from .errors import InputError as InputError
+    from .errors import ModelError as ModelError
+    from .errors import QfiError as QfiError
+    from .errors import SolverError as SolverError
+    from .limits import Limits as Limits
+    from .plant import LinearPlant as LinearPlant
+    from .report import certificate_schema as certificate_schema
+    from .report import report as report
+    from .report import validate_certificate as validate_certificate
+    from .reproduce import reproduce as reproduce
+    from .robust import BoxCertificate as BoxCertificate
+    from .robust import RobustCertificate as RobustCertificate
+    from .schedule import IntervalCertificate as IntervalCertificate
+    from .schedule import Schedule as Schedule
+    from .schedule import TimeVaryingCertificate as TimeVaryingCertificate
+    from .schedule import schedule as schedule
+    from .simulate import EnvelopeCheck as EnvelopeCheck
+    from .simulate import Trajectory as Trajectory
+    from .simulate import simulate as simulate
+    from .sweep import BatchTrajectory as BatchTrajectory
+    from .sweep import ScheduledTrajectory as ScheduledTrajectory
+    from .sweep import SpeedProfile as SpeedProfile
+    from .sweep import simulate_batch as simulate_batch
+    from .sweep import simulate_scheduled as simulate_scheduled
+    from .symbolic import SymbolicPlant as SymbolicPlant
+    from .symbolic import builtin_models as builtin_models
+    from .symbolic import load_model as load_model
+    from .worst_case import WorstCase as WorstCase
+    from .worst_case import worst_case_disturbance as worst_case_disturbance
+    from .worst_case import worst_case_disturbances as worst_case_disturbances

@@ -7,21 +7,36 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NoReturn
-
-import numpy as np
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from . import __version__
-from .certify import Certificate, certify
-from .design import Design, design, sign_convention, signed_gain
-from .errors import InputError, QfiError, interface
+from .cli_run import EXIT_USAGE
+from .errors import InputError, QfiError
 from .output import jsonable
-from .symbolic import builtin_models, load_model
 
-EXIT_USAGE = 2
+if TYPE_CHECKING:  # the heavy modules are imported by the commands that use them
+    import numpy as np
+
+    from .certify import Certificate
+    from .design import Design
+
+
+def builtin_models() -> list[str]:
+    """The built-in models' names, read without loading CasADi (for --help)."""
+    import importlib
+    import pkgutil
+
+    try:
+        package = importlib.import_module("qfi_opt.models")
+    except ImportError:
+        from .symbolic import builtin_models as names
+
+        return names()
+    return sorted(m.name for m in pkgutil.iter_modules(package.__path__) if m.name[0] != "_")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -46,6 +61,8 @@ def _parse_set(items: Sequence[str]) -> dict[str, float]:
 
 def _parse_matrix(text: str, name: str) -> list[list[float]]:
     """A matrix option: rows split by ';', entries by ',' ("1,0;0,2"), or "diag:1,2"."""
+    import numpy as np
+
     form = "write a matrix as 1,0;0,2 (rows split by ';') or a diagonal as diag:1,2"
     body = text.strip()
     diagonal = body.lower().startswith("diag:")
@@ -64,6 +81,10 @@ def _parse_matrix(text: str, name: str) -> list[list[float]]:
 
 def _matrix_options(args: argparse.Namespace, *names: str) -> dict[str, Any]:
     """The matrix options among ``names`` that were given, parsed (the K in --sign's convention)."""
+    import numpy as np
+
+    from .design import signed_gain
+
     out: dict[str, Any] = {}
     for name in names:
         text = getattr(args, name, None)
@@ -241,7 +262,18 @@ def _add_out_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
 
 
+def _add_quiet_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress bar (there is none unless stderr is a terminal)",
+    )
+
+
 def _design(args: argparse.Namespace) -> Design:
+    from .design import design
+    from .symbolic import load_model
+
     plant = load_model(args.model, **_parse_set(args.set)).linearize()
     return design(
         plant,
@@ -255,6 +287,8 @@ def _design(args: argparse.Namespace) -> Design:
 
 
 def _fmt(M: Any) -> str:
+    import numpy as np
+
     arr = np.atleast_2d(np.asarray(M, dtype=float))
     rows = ["[" + ", ".join(f"{v: .6g}" for v in row) + "]" for row in arr]
     return "[" + ", ".join(rows) + "]"
@@ -262,6 +296,10 @@ def _fmt(M: Any) -> str:
 
 def _signed(data: dict[str, Any], sign: str) -> dict[str, Any]:
     """A summary's K in convention ``sign``, with the convention beside it."""
+    import numpy as np
+
+    from .design import sign_convention, signed_gain
+
     out = dict(data)
     out["K"] = signed_gain(np.array(data["K"]), sign).tolist()
     out["K_convention"] = sign_convention(sign)
@@ -269,6 +307,8 @@ def _signed(data: dict[str, Any], sign: str) -> dict[str, Any]:
 
 
 def _design_text(d: Design, sign: str = "paper") -> list[str]:
+    from .design import sign_convention, signed_gain
+
     p = d.plant
     params = ", ".join(f"{k}={v:g}" for k, v in p.parameters.items())
     lines = [f"model      {p.name}" + (f" ({params})" if params else "")]
@@ -311,6 +351,8 @@ def _cmd_design(args: argparse.Namespace) -> int:
 
 
 def _cmd_certify(args: argparse.Namespace) -> int:
+    from .certify import certify
+
     d = _design(args)
     if args.dt_controller is not None:
         return _certify_sampled(args, d)
@@ -330,6 +372,10 @@ def _parse_vector(text: str, name: str) -> list[float]:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .certify import certify
+    from .design import sign_convention, signed_gain
     from .disturbances import parse_disturbance
     from .figures import plot_responses
     from .output import atomic_dir, check_target, write_json
@@ -408,6 +454,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _certify_sampled(args: argparse.Namespace, d: Design) -> int:
     """certify --dt-controller: the sampled controller's certificate on the continuous plant."""
+    from .certify import certify
     from .discrete import discretize
 
     c = certify(discretize(d, dt=args.dt_controller), alpha=args.alpha, w_max=args.w_max)
@@ -431,6 +478,8 @@ def _certify_sampled(args: argparse.Namespace, d: Design) -> int:
 
 def _limits(args: argparse.Namespace) -> Any:
     """--u-max / --rate-max as qfi_opt.Limits (None without either)."""
+    import numpy as np
+
     from .limits import Limits
 
     if args.u_max is None and args.rate_max is None:
@@ -453,6 +502,9 @@ def _add_limit_args(p: argparse.ArgumentParser) -> None:
 
 def _simulate_sampled(args: argparse.Namespace, d: Design, dist: Any, x0: list[float]) -> int:
     """simulate --dt-controller: the sampled controller on the model's own (nonlinear) f."""
+    import numpy as np
+
+    from .certify import certify
     from .discrete import discretize
     from .discrete.figures import plot_sampled
     from .discrete.simulate import simulate_sampled
@@ -511,6 +563,7 @@ def _cmd_codegen(args: argparse.Namespace) -> int:
     from .codegen import codegen
     from .discrete import discretize
     from .output import check_target
+    from .symbolic import load_model
 
     check_target(args.out, force=args.force)
     if args.speeds is not None:
@@ -558,6 +611,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _parse_speeds(text: str) -> np.ndarray:
+    import numpy as np
+
     parts = text.split(":")
     try:
         if len(parts) != 3:
@@ -565,45 +620,17 @@ def _parse_speeds(text: str) -> np.ndarray:
         start, stop, count = float(parts[0]), float(parts[1]), int(parts[2])
     except ValueError:
         raise QfiError(f"--speeds expects START:STOP:N, e.g. 5:60:56; got {text!r}") from None
+    if not (math.isfinite(start) and math.isfinite(stop)):
+        raise QfiError(f"--speeds needs a finite START and STOP; got {text!r}")
     if count < 2 or not stop > start:
         raise QfiError(f"--speeds needs STOP > START and N >= 2; got {text!r}")
     return np.linspace(start, stop, count)
 
 
-class _Progress:
-    """A one-line progress bar on stderr (only when stderr is a terminal or the sweep is long)."""
-
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
-
-    def __call__(self, fraction: float, stage: str) -> None:
-        if not self.enabled:
-            return
-        width = 30
-        done = round(width * fraction)
-        end = "\n" if fraction >= 1.0 else ""
-        sys.stderr.write(
-            f"\rsweep [{'#' * done}{'.' * (width - done)}] {fraction:4.0%} {stage:<26}{end}"
-        )
-        sys.stderr.flush()
-
-
-def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .figures import plot_bounds, plot_gains
-    from .interop import check_file_target, schedule_csv_text, schedule_to_mat
-    from .output import atomic_dir, check_target, write_json
+def _schedule_for_sweep(args: argparse.Namespace, model: Any, speeds: Any, progress: Any) -> Any:
     from .schedule import schedule
 
-    check_target(args.out, force=args.force)
-    mat_inside = (
-        args.mat is not None and Path(args.mat).resolve().parent == Path(args.out).resolve()
-    )
-    if args.mat is not None and not mat_inside:
-        check_file_target(args.mat, force=args.force)
-    speeds = _parse_speeds(args.speeds)
-    model = load_model(args.model, **_parse_set(args.set))
-    progress = _Progress(sys.stderr.isatty() or speeds.size >= 200)
-    s = schedule(
+    return schedule(
         model,
         args.parameter,
         speeds,
@@ -615,6 +642,28 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         **_schedule_options(args),
         **_robust_options(args),
     )
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .design import sign_convention, signed_gain
+    from .figures import plot_bounds, plot_gains
+    from .interop import check_file_target, schedule_csv_text, schedule_to_mat
+    from .output import atomic_dir, check_target, write_json
+    from .progress import Progress
+    from .symbolic import load_model
+
+    check_target(args.out, force=args.force)
+    mat_inside = (
+        args.mat is not None and Path(args.mat).resolve().parent == Path(args.out).resolve()
+    )
+    if args.mat is not None and not mat_inside:
+        check_file_target(args.mat, force=args.force)
+    speeds = _parse_speeds(args.speeds)
+    model = load_model(args.model, **_parse_set(args.set))
+    with Progress("sweep", quiet=args.quiet) as progress:
+        s = _schedule_for_sweep(args, model, speeds, progress)
     rows = s.table()
     with atomic_dir(args.out, force=args.force) as tmp:
         text = schedule_csv_text(s, sign=args.sign)
@@ -662,20 +711,13 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    import signal
-
     from .output import check_target
+    from .progress import Progress
     from .report import report
 
     check_target(args.out, force=args.force)
     speeds = _parse_speeds(args.speeds)
-    progress = _Progress(sys.stderr.isatty())
-
-    def _terminate(signum: int, frame: Any) -> NoReturn:
-        raise SystemExit(128 + signum)  # unwinds through atomic_dir, which removes its temp folder
-
-    previous = signal.signal(signal.SIGTERM, _terminate)
-    try:
+    with Progress("report", quiet=args.quiet) as progress:
         r = report(
             args.model,
             speeds,
@@ -693,8 +735,6 @@ def _cmd_report(args: argparse.Namespace) -> int:
             **_schedule_options(args),
             **_robust_options(args),
         )
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     line = r.verdict + (f": {r.reason}" if r.reason else "")
     print(f"{r.data['metadata']['model']['name']}: {speeds.size} speeds, {line}")
     sim = r.data["simulation"]
@@ -812,6 +852,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_design_args(p, single=False)
     _add_robust_args(p)
     _add_out_args(p)
+    _add_quiet_arg(p)
     p.set_defaults(func=_cmd_sweep)
     p = sub.add_parser(
         "report", help="certification report over a speed range: report.html, certificate.json"
@@ -836,6 +877,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_design_args(p, single=False)
     _add_robust_args(p)
     _add_out_args(p)
+    _add_quiet_arg(p)
     p.set_defaults(func=_cmd_report)
     p = sub.add_parser("reproduce", help="reproduce the paper's Figs. 2, 3, 5 and its numbers")
     p.add_argument("--dt", type=float, default=0.01, help="output interval of the simulations [s]")
@@ -844,16 +886,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _run(args: argparse.Namespace) -> int:
+    """The command; a writing one inside the claim of its --out (a second run for it fails)."""
+    if getattr(args, "out", None) is None:
+        return int(args.func(args))
+    from .output import claimed
+
+    with claimed(args.out, force=args.force) as claim:
+        args.claim = claim
+        return int(args.func(args))
+
+
+def _written(args: argparse.Namespace) -> str | None:
+    claim = getattr(args, "claim", None)
+    return args.out if claim is not None and claim.committed else None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; returns the exit status."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        with interface("cli"):  # messages name --options, not Python keywords
-            return int(args.func(args))
-    except QfiError as exc:
-        print("qfi-opt: error: " + " ".join(str(exc).split()), file=sys.stderr)
-        return EXIT_USAGE
+    """Run the command line; returns the exit status (0, 1 a claim did not verify, 2 an error,
+    130/143 interrupted)."""
+    from .cli_run import run_command
+
+    args = argparse.Namespace(command="qfi-opt")
+
+    def parse() -> int:
+        nonlocal args
+        args = build_parser().parse_args(argv)
+        return 0
+
+    code = run_command("qfi-opt", parse)  # --help into a closed pipe is one line too
+    if code != 0 or not hasattr(args, "func"):
+        return code
+    return run_command(args.command, lambda: _run(args), lambda: _written(args))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -499,8 +499,8 @@ def test_interrupt_leaves_nothing(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_sigterm_during_the_cli_run_leaves_nothing(tmp_path, monkeypatch):
-    """The CLI turns SIGTERM into SystemExit, so the temporary folder is removed."""
+def test_sigterm_during_the_cli_run_leaves_nothing(tmp_path, monkeypatch, capsys):
+    """SIGTERM unwinds the CLI run: the temporary folder is removed, one line, exit 143."""
 
     def terminated(*args: Any, **kwargs: Any) -> None:
         os.kill(os.getpid(), signal.SIGTERM)
@@ -508,10 +508,11 @@ def test_sigterm_during_the_cli_run_leaves_nothing(tmp_path, monkeypatch):
     monkeypatch.setattr(figures, "plot_gains", terminated)
     before = signal.getsignal(signal.SIGTERM)
     out = tmp_path / "r"
-    with pytest.raises(SystemExit) as exc:
-        main(["report", "four_wheel_steering", "--speeds", "5:60:2", "--alpha", "0.1",
-              "--t-final", "2", "--out", str(out)])  # fmt: skip
-    assert exc.value.code == 128 + signal.SIGTERM
+    code = main(["report", "four_wheel_steering", "--speeds", "5:60:2", "--alpha", "0.1",
+                 "--t-final", "2", "--out", str(out)])  # fmt: skip
+    assert code == 128 + signal.SIGTERM
+    err = capsys.readouterr().err
+    assert err == "qfi-opt: interrupted by SIGTERM during report; nothing was written\n"
     assert list(tmp_path.iterdir()) == []
     assert signal.getsignal(signal.SIGTERM) is before  # the handler is restored
 
