@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
-from . import __version__
+from . import __version__, resources
 from .cli_run import EXIT_USAGE
 from .errors import InputError, QfiError
 from .output import jsonable
@@ -372,6 +372,10 @@ def _parse_vector(text: str, name: str) -> list[float]:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    _check_samples_file(args.disturbance)  # these two before the heavy imports
+    if args.dt_controller is None:
+        dt = args.dt if args.dt is not None else args.t_final / 1000.0
+        _check_simulation_size(args.t_final, dt, _SMALLEST, 2, "shorten --t-final or raise --dt")
     import numpy as np
 
     from .certify import certify
@@ -384,6 +388,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     check_target(args.out, force=args.force)
     d = _design(args)
     plant = d.plant
+    if args.dt_controller is None:
+        dt = args.dt if args.dt is not None else args.t_final / 1000.0
+        _check_simulation_size(args.t_final, dt, plant, 2, "shorten --t-final or raise --dt")
     dist = parse_disturbance(args.disturbance, plant)
     x0 = _parse_vector(args.x0, "--x0") if args.x0 else [0.0] * plant.n
     if args.dt_controller is not None:
@@ -611,8 +618,6 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _parse_speeds(text: str) -> np.ndarray:
-    import numpy as np
-
     parts = text.split(":")
     try:
         if len(parts) != 3:
@@ -624,7 +629,55 @@ def _parse_speeds(text: str) -> np.ndarray:
         raise QfiError(f"--speeds needs a finite START and STOP; got {text!r}")
     if count < 2 or not stop > start:
         raise QfiError(f"--speeds needs STOP > START and N >= 2; got {text!r}")
+    resources.require(
+        resources.sweep_bytes(count),
+        f"--speeds {text} ({count} speeds)",
+        f"ask for at most {resources.most_speeds()} speeds",
+    )
+    import numpy as np
+
     return np.linspace(start, stop, count)
+
+
+def _check_samples_file(spec: str) -> None:
+    """--disturbance samples:FILE: a regular file of a size that fits (not /dev/zero, a FIFO)."""
+    kind, _, rest = spec.partition(":")
+    if kind.strip().lower() != "samples" or not rest.strip():
+        return
+    path = Path(rest.strip())
+    if path.exists() and not path.is_file():
+        raise InputError(
+            f"--disturbance samples:{rest.strip()}: {path} is not a regular file; give a CSV "
+            "file of samples (columns t, w1, ...)"
+        )
+    if path.is_file():
+        size = path.stat().st_size
+        resources.require(
+            resources.file_bytes(size),
+            f"the samples file {path} ({resources.format_bytes(size)})",
+            "give fewer samples",
+        )
+
+
+#: the sizes of the smallest plant (n = m = nw = 1), for a bound before the model is loaded
+_SMALLEST = argparse.Namespace(n=1, m=1, nw=1)
+
+
+def _check_simulation_size(t_final: Any, dt: Any, plant: Any, runs: int, fix: str) -> None:
+    """Refuse a simulation whose trajectories cannot fit in memory (before it starts)."""
+    try:
+        samples = float(t_final) / float(dt) + 1.0
+    except (TypeError, ValueError, ZeroDivisionError):
+        return  # the simulation's own checks name what is wrong
+    if not (math.isfinite(samples) and samples > 0):
+        return
+    values = 1 + plant.n + plant.m + 3 * plant.nw
+    resources.require(
+        resources.simulation_bytes(samples, values, runs),
+        f"a simulation of {samples:.3g} samples (--t-final {t_final:g} / --dt {dt:g})"
+        + (f" at {runs} speeds" if runs > 2 else ""),
+        fix,
+    )
 
 
 def _schedule_for_sweep(args: argparse.Namespace, model: Any, speeds: Any, progress: Any) -> Any:
@@ -645,6 +698,7 @@ def _schedule_for_sweep(args: argparse.Namespace, model: Any, speeds: Any, progr
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
+    speeds = _parse_speeds(args.speeds)  # refused before the heavy imports when too large
     import numpy as np
 
     from .design import sign_convention, signed_gain
@@ -660,7 +714,6 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     )
     if args.mat is not None and not mat_inside:
         check_file_target(args.mat, force=args.force)
-    speeds = _parse_speeds(args.speeds)
     model = load_model(args.model, **_parse_set(args.set))
     with Progress("sweep", quiet=args.quiet) as progress:
         s = _schedule_for_sweep(args, model, speeds, progress)
@@ -711,12 +764,22 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
+    speeds = _parse_speeds(args.speeds)  # refused before the heavy imports when too large
+    _check_samples_file(args.disturbance)
     from .output import check_target
     from .progress import Progress
     from .report import report
+    from .symbolic import load_model
 
     check_target(args.out, force=args.force)
-    speeds = _parse_speeds(args.speeds)
+    model = load_model(args.model, **_parse_set(args.set))
+    _check_simulation_size(
+        args.t_final,
+        args.dt,
+        model,
+        speeds.size + 3,
+        "shorten --t-final, raise --dt or use fewer speeds",
+    )
     with Progress("report", quiet=args.quiet) as progress:
         r = report(
             args.model,
