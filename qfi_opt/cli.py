@@ -977,7 +977,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         return 0
 
-    code = run_command("qfi-opt", parse)  # --help into a closed pipe is one line too
+    code = run_command("qfi-opt", parse, swallow=False)  # --help into a closed pipe is one line too
     if code != 0 or not hasattr(args, "func"):
         return code
     return run_command(args.command, lambda: _run(args), lambda: _written(args))

@@ -17,7 +17,7 @@ import sys
 import threading
 import warnings
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from typing import Any, TextIO
 
 from .errors import QfiError, interface
@@ -116,11 +116,23 @@ def _interrupted(signum: int, command: str, written: str | None) -> int:
 
 
 def run_command(
-    command: str, run: Callable[[], int], written: Callable[[], str | None] = lambda: None
+    command: str,
+    run: Callable[[], int],
+    written: Callable[[], str | None] = lambda: None,
+    *,
+    swallow: bool = True,
 ) -> int:
-    """Run one command under the contract above; ``written()`` names its complete output."""
+    """Run one command under the contract above; ``written()`` names its complete output.
+
+    With ``swallow``, what libraries write to sys.stderr while it runs is dropped (argument
+    parsing runs without it: its errors are the user's line).
+    """
     try:
-        with signals_as_exceptions(), warnings.catch_warnings(), _library_output_swallowed():
+        with (
+            signals_as_exceptions(),
+            warnings.catch_warnings(),
+            _library_output_swallowed() if swallow else nullcontext(),
+        ):
             warnings.simplefilter("ignore")
             with interface("cli"):  # messages name --options, not Python keywords
                 code = int(run())
