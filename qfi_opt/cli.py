@@ -354,6 +354,7 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     from .certify import certify
 
     d = _design(args)
+    _check_lmi_size(d.plant)
     if args.dt_controller is not None:
         return _certify_sampled(args, d)
     c = certify(d, alpha=args.alpha, w_max=args.w_max)
@@ -392,6 +393,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         dt = args.dt if args.dt is not None else args.t_final / 1000.0
         _check_simulation_size(args.t_final, dt, plant, 2, "shorten --t-final or raise --dt")
     dist = parse_disturbance(args.disturbance, plant)
+    if getattr(dist, "alpha", None) is not None:  # the check certifies the design
+        _check_lmi_size(plant)
     x0 = _parse_vector(args.x0, "--x0") if args.x0 else [0.0] * plant.n
     if args.dt_controller is not None:
         return _simulate_sampled(args, d, dist, x0)
@@ -659,6 +662,15 @@ def _check_samples_file(spec: str) -> None:
         )
 
 
+def _check_lmi_size(plant: Any) -> None:
+    """Refuse a plant whose state LMIs (the certificate's (M0, beta0)) cannot fit in memory."""
+    resources.require(
+        resources.state_lmi_bytes(plant.n),
+        f"certifying a {plant.n}-state plant (an LMI in its {plant.n} x {plant.n} matrix P)",
+        "reduce the model (e.g. a balanced truncation) before certifying it",
+    )
+
+
 #: the sizes of the smallest plant (n = m = nw = 1), for a bound before the model is loaded
 _SMALLEST = argparse.Namespace(n=1, m=1, nw=1)
 
@@ -715,6 +727,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     if args.mat is not None and not mat_inside:
         check_file_target(args.mat, force=args.force)
     model = load_model(args.model, **_parse_set(args.set))
+    _check_lmi_size(model)
     with Progress("sweep", quiet=args.quiet) as progress:
         s = _schedule_for_sweep(args, model, speeds, progress)
     rows = s.table()
@@ -773,6 +786,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
     check_target(args.out, force=args.force)
     model = load_model(args.model, **_parse_set(args.set))
+    _check_lmi_size(model)
     _check_simulation_size(
         args.t_final,
         args.dt,

@@ -28,6 +28,7 @@ __all__ = [
     "format_bytes",
     "require",
     "simulation_bytes",
+    "state_lmi_bytes",
     "sweep_bytes",
 ]
 
@@ -41,6 +42,9 @@ BYTES_PER_SPEED = 64 * 1024
 BYTES_PER_SAMPLE_VALUE = 256
 #: memory per byte of a samples file read as numbers (text, lines, the parsed array)
 BYTES_PER_FILE_BYTE = 16
+#: copies of the dense KKT matrix of a state LMI a solve holds (an estimate: cvxpy's canonical
+#: form and its stuffing, Clarabel's KKT and factors)
+LMI_COPIES = 16
 _UNITS = {"": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
 
 
@@ -110,6 +114,14 @@ def most_speeds() -> int:
 def simulation_bytes(samples: float, values_per_sample: float, runs: float = 1.0) -> float:
     """Estimated memory of ``runs`` simulations of ``samples`` output times each."""
     return float(samples) * float(values_per_sample) * float(runs) * BYTES_PER_SAMPLE_VALUE
+
+
+def state_lmi_bytes(n: int) -> float:
+    """Estimated memory of the certificate's LMIs in the n x n matrix P of the closed loop
+    (``(M0, beta0)`` of A + B K): the dense KKT system of a PSD cone of n(n+1)/2 entries, held
+    :data:`LMI_COPIES` times (cvxpy's canonical form, Clarabel's factors)."""
+    entries = n * (n + 1) / 2
+    return LMI_COPIES * 8.0 * entries**2
 
 
 def file_bytes(size: float) -> float:

@@ -4,8 +4,15 @@ JSON, plots of both against speed, a progress bar on long sweeps, and its failur
 from __future__ import annotations
 
 import csv
+import fcntl
 import json
 import math
+import os
+import re
+import struct
+import subprocess
+import sys
+import termios
 from pathlib import Path
 
 import matplotlib.image
@@ -209,13 +216,39 @@ def test_existing_out_needs_force(tmp_path, capsys):
     ]
 
 
-def test_progress_bar_on_a_long_sweep(tmp_path, capsys):
+def _on_a_terminal(tmp_path: Path, *extra: str) -> str:
+    """Run a sweep in a subprocess whose stderr is a terminal (a pty); what it showed there."""
+    master, slave = os.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))  # 120 columns
+    argv = [sys.executable, "-m", "qfi_opt", "sweep", "four_wheel_steering", "--speeds",
+            "5:60:3", *extra, "--out", str(tmp_path / f"s{len(extra)}")]  # fmt: skip
+    try:
+        done = subprocess.run(argv, stderr=slave, stdout=subprocess.PIPE, timeout=600)
+    finally:
+        os.close(slave)
+    assert done.returncode == 0
+    shown = b""
+    while True:
+        try:
+            chunk = os.read(master, 65536)
+        except OSError:  # EIO: the terminal's other side is closed and drained
+            break
+        if not chunk:
+            break
+        shown += chunk
+    os.close(master)
+    return shown.decode(errors="replace")
+
+
+def test_progress_bar_only_on_a_terminal(tmp_path, capsys):
+    """A tqdm bar with the rate and the time left on a terminal; nothing on a pipe or with
+    --quiet (issue 12)."""
     out = tmp_path / "sweep"
-    assert _sweep(out, "--alpha", str(ALPHA), speeds="5:60:200") == 0
+    assert _sweep(out, "--alpha", str(ALPHA), speeds="5:60:3") == 0
     cap = capsys.readouterr()
-    assert "200 speeds, certified over [5, 60]" in cap.out
-    assert "sweep [" in cap.err
-    assert "100%" in cap.err and cap.err.endswith("\n")
-    assert "qfi-opt: error" not in cap.err
-    _, rows = _read_csv(out / "sweep.csv")
-    assert len(rows) == 200
+    assert "3 speeds, certified over [5, 60]" in cap.out
+    assert cap.err == ""  # stderr is not a terminal here
+    shown = _on_a_terminal(tmp_path)
+    assert re.search(r"sweep: +100%\|", shown), shown
+    assert re.search(r"100/100 \[\d\d:\d\d<\d\d:\d\d, +[\d.]+(%/s|s/%)", shown), shown
+    assert _on_a_terminal(tmp_path, "--quiet") == ""
