@@ -1,7 +1,5 @@
 """``python -m qfi_opt`` runs the ``qfi-opt`` command line."""
 
-import sys
+from .cli import run
 
-from .cli import main
-
-sys.exit(main())
+run()

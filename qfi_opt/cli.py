@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -997,5 +998,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     return run_command(args.command, lambda: _run(args), lambda: _written(args))
 
 
+def run() -> NoReturn:
+    """The ``qfi-opt`` program: :func:`main`, then exit with its status.
+
+    An interrupted run ends with ``os._exit(128 + signal)`` once its line is out: an interrupt
+    that landed inside a C extension's module initialisation makes the interpreter re-raise
+    SIGINT at exit (status -2 instead of 130) although the run handled it.
+    """
+    code = main()
+    if code >= 128:
+        try:
+            sys.stdout.flush()
+        except (OSError, ValueError):
+            pass
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    run()

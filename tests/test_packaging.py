@@ -98,7 +98,7 @@ def test_wheel_contents(tmp_path):
     with zipfile.ZipFile(wheels[0]) as zf:
         names = set(zf.namelist())
         dist_info = [n for n in names if n.endswith(".dist-info/entry_points.txt")]
-        assert dist_info and "qfi-opt = qfi_opt.cli:main" in zf.read(dist_info[0]).decode()
+        assert dist_info and "qfi-opt = qfi_opt.cli:run" in zf.read(dist_info[0]).decode()
     _check_layout({n for n in names if ".dist-info/" not in n})
 
 
@@ -159,4 +159,4 @@ def test_pyproject_declares_the_layout():
     tool = cfg["tool"]["setuptools"]
     assert "models" not in tool["packages"]
     assert tool["package-dir"]["qfi_opt.models"] == "models"
-    assert cfg["project"]["scripts"]["qfi-opt"] == "qfi_opt.cli:main"
+    assert cfg["project"]["scripts"]["qfi-opt"] == "qfi_opt.cli:run"
