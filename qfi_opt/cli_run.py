@@ -82,10 +82,16 @@ def signals_as_exceptions() -> Iterator[None]:
             signal.signal(s, handler)
 
 
+def one_line(text: str) -> str:
+    """``text`` as one printable line: what cannot be printed (line breaks of any kind, control
+    characters a user's argument may hold) shown as its escape."""
+    return "".join(c if c.isprintable() else ascii(c)[1:-1] for c in text)
+
+
 def say(line: str) -> None:
     """One line on stderr (nothing if stderr itself is closed)."""
     try:
-        print(line, file=sys.stderr, flush=True)
+        print(one_line(line), file=sys.stderr, flush=True)
     except (OSError, ValueError):
         pass
 
