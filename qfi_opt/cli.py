@@ -966,8 +966,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: the largest magnitude of a number on the command line: its square (alpha^2 in the state
+#: envelope, v^2 in a model) must stay finite in double precision (about 1.8e308)
+LARGEST = 1e150
+
+
+def _check_magnitudes(args: argparse.Namespace) -> None:
+    """Refuse numbers whose squares overflow (--alpha 1e160, --set v=1e300) before any work."""
+    given = [(f"--{k.replace('_', '-')}", getattr(args, k, None)) for k in ("alpha", "w_max")]
+    given += [(f"--set {k}", v) for k, v in _parse_set(getattr(args, "set", None) or []).items()]
+    for name, value in given:
+        if isinstance(value, float) and math.isfinite(value) and abs(value) > LARGEST:
+            raise InputError(
+                f"{name} = {value:g} is too large to compute with (its square overflows double "
+                f"precision); give a magnitude of at most {LARGEST:g}, or change the units"
+            )
+
+
 def _run(args: argparse.Namespace) -> int:
     """The command; a writing one inside the claim of its --out (a second run for it fails)."""
+    _check_magnitudes(args)
     if getattr(args, "out", None) is None:
         return int(args.func(args))
     from .output import claimed

@@ -48,7 +48,7 @@ EDGE = [
     (["design", "big.json"], "beyond what double precision handles"),
     (["design", "deep.json"], "nested too deeply"),
     (["design", "huge_int.json"], ""),
-    (["design", "four_wheel_steering", "--set", "v=1e300"], "beyond what double precision"),
+    (["design", "four_wheel_steering", "--set", "v=1e300"], "--set v = 1e+300 is too large"),
     (
         [
             "report",
@@ -64,7 +64,7 @@ EDGE = [
             "--out",
             "new",
         ],
-        "beyond what double precision",
+        "--alpha = 1e+160 is too large to compute with",
     ),
     (
         [
