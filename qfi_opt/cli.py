@@ -17,7 +17,6 @@ from typing import TYPE_CHECKING, Any, NoReturn
 from . import __version__, resources
 from .cli_run import EXIT_USAGE
 from .errors import InputError, QfiError
-from .output import jsonable
 
 if TYPE_CHECKING:  # the heavy modules are imported by the commands that use them
     import numpy as np
@@ -345,6 +344,8 @@ def _certificate_text(c: Certificate, sign: str = "paper") -> list[str]:
 
 
 def _cmd_design(args: argparse.Namespace) -> int:
+    from .output import jsonable
+
     d = _design(args)
     if args.json:
         print(json.dumps(jsonable(_signed(d.summary(), args.sign)), indent=1))
@@ -355,6 +356,7 @@ def _cmd_design(args: argparse.Namespace) -> int:
 
 def _cmd_certify(args: argparse.Namespace) -> int:
     from .certify import certify
+    from .output import jsonable
 
     d = _design(args)
     _check_lmi_size(d.plant)
@@ -469,6 +471,7 @@ def _certify_sampled(args: argparse.Namespace, d: Design) -> int:
     """certify --dt-controller: the sampled controller's certificate on the continuous plant."""
     from .certify import certify
     from .discrete import discretize
+    from .output import jsonable
 
     c = certify(discretize(d, dt=args.dt_controller), alpha=args.alpha, w_max=args.w_max)
     if args.json:
@@ -575,7 +578,7 @@ def _simulate_sampled(args: argparse.Namespace, d: Design, dist: Any, x0: list[f
 def _cmd_codegen(args: argparse.Namespace) -> int:
     from .codegen import codegen
     from .discrete import discretize
-    from .output import check_target
+    from .output import check_target, jsonable
     from .symbolic import load_model
 
     check_target(args.out, force=args.force)

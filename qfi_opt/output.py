@@ -17,7 +17,6 @@ the claim is made, committed or removed, so a signal never leaves a part of it b
 
 from __future__ import annotations
 
-import ctypes
 import errno
 import json
 import math
@@ -263,6 +262,8 @@ def _signals_held() -> Iterator[None]:
 
 def _renameat2(src: Path, dst: Path, flags: int) -> bool:
     """``renameat2(src, dst, flags)``; False when the system or the file system lacks it."""
+    import ctypes
+
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         call = libc.renameat2

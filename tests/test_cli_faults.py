@@ -223,9 +223,9 @@ def test_a_signal_at_a_random_moment(tmp_path, command, signum):
         stderr=subprocess.PIPE,
         text=True,
     )
-    claim = tmp_path / ".out.qfi-claim"
-    while not claim.exists() and proc.poll() is None:  # the run has started
-        time.sleep(0.01)
+    claim, deadline = tmp_path / ".out.qfi-claim", time.monotonic() + 30
+    while not claim.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)  # the run has started (claimed its --out)
     time.sleep(rng.uniform(0.0, 3.0))
     if proc.poll() is None:
         proc.send_signal(signum)
