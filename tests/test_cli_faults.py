@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import random
+import resource
 import signal
 import subprocess
 import sys
@@ -192,6 +193,26 @@ def test_a_full_disk_is_one_line():
     assert _one_line(done.stderr) == (
         "qfi-opt: error: No space left on device: the output; design stopped, nothing was written"
     )
+
+
+def _small_files() -> None:
+    """In the child: files larger than 2000 bytes cannot be written (EFBIG instead of SIGXFSZ)."""
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (2000, 2000))
+
+
+def test_a_failed_write_of_an_output_file_is_one_line_and_leaves_nothing(tmp_path):
+    (tmp_path / "mine.txt").write_text("mine")
+    argv = [sys.executable, "-m", "qfi_opt", "simulate", "scalar_input", "--disturbance",
+            "constant:1", "--t-final", "1", "--out", "out"]  # fmt: skip
+    done = subprocess.run(
+        argv, cwd=tmp_path, capture_output=True, text=True, timeout=600, preexec_fn=_small_files
+    )
+    assert done.returncode == USAGE, done.stderr
+    line = _one_line(done.stderr)
+    assert line.startswith("qfi-opt: error: File too large: "), line
+    assert line.endswith("; simulate stopped, nothing was written"), line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.txt"]
 
 
 # --- signals at random moments --------------------------------------------------------------------

@@ -53,7 +53,10 @@ def test_an_empty_folder_that_appears_is_not_replaced(tmp_path, monkeypatch, ren
     assert _listing(tmp_path) == ["race"]
 
 
-def test_force_replaces_only_the_folder_it_was_given(tmp_path):
+@pytest.mark.parametrize("renameat2", [True, False], ids=["renameat2", "fallback"])
+def test_force_replaces_only_the_folder_it_was_given(tmp_path, monkeypatch, renameat2):
+    if not renameat2:
+        monkeypatch.setattr(output, "_renameat2", lambda src, dst, flags: False)
     target = tmp_path / "out"
     target.mkdir()
     (target / "old.txt").write_text("old")
