@@ -527,8 +527,11 @@ def _simulate_sampled(args: argparse.Namespace, d: Design, dist: Any, x0: list[f
     from .output import atomic_dir, write_json
 
     h = args.dt_controller
-    dd = discretize(d, dt=h, limits=_limits(args))
     substeps = max(1, round(h / args.dt)) if args.dt is not None else 10
+    if h > 0 and args.t_final > 0:
+        how = f"--t-final {args.t_final:g}, {substeps} steps per --dt-controller {h:g}"
+        _check_simulation_size(args.t_final, h / substeps, d.plant, 1, "shorten --t-final", how)
+    dd = discretize(d, dt=h, limits=_limits(args))
     tr = simulate_sampled(dd, x0=x0, w=dist, t_final=args.t_final, substeps=substeps)
     alpha = getattr(dist, "alpha", None)
     cert = certify(dd, alpha=alpha, w_max=args.w_max) if alpha is not None else None
@@ -681,7 +684,9 @@ def _check_lmi_size(plant: Any) -> None:
 _SMALLEST = argparse.Namespace(n=1, m=1, nw=1)
 
 
-def _check_simulation_size(t_final: Any, dt: Any, plant: Any, runs: int, fix: str) -> None:
+def _check_simulation_size(
+    t_final: Any, dt: Any, plant: Any, runs: int, fix: str, how: str | None = None
+) -> None:
     """Refuse a simulation whose trajectories cannot fit in memory (before it starts)."""
     try:
         samples = float(t_final) / float(dt) + 1.0
@@ -692,7 +697,7 @@ def _check_simulation_size(t_final: Any, dt: Any, plant: Any, runs: int, fix: st
     values = 1 + plant.n + plant.m + 3 * plant.nw
     resources.require(
         resources.simulation_bytes(samples, values, runs),
-        f"a simulation of {samples:.3g} samples (--t-final {t_final:g} / --dt {dt:g})"
+        f"a simulation of {samples:.3g} samples ({how or f'--t-final {t_final:g} / --dt {dt:g}'})"
         + (f" at {runs} speeds" if runs > 2 else ""),
         fix,
     )
