@@ -272,11 +272,17 @@ def _add_quiet_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _design(args: argparse.Namespace) -> Design:
-    from .design import design
+def _plant(args: argparse.Namespace) -> Any:
+    """The linear plant of MODEL and --set."""
     from .symbolic import load_model
 
-    plant = load_model(args.model, **_parse_set(args.set)).linearize()
+    return load_model(args.model, **_parse_set(args.set)).linearize()
+
+
+def _design(args: argparse.Namespace, plant: Any = None) -> Design:
+    from .design import design
+
+    plant = _plant(args) if plant is None else plant
     return design(
         plant,
         **_matrix_options(args, "Q", "R", "K", "L"),
@@ -358,8 +364,10 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     from .certify import certify
     from .output import jsonable
 
-    d = _design(args)
-    _check_lmi_size(d.plant)
+    _check_lmi_size(args.model)  # before the plant file is loaded
+    plant = _plant(args)
+    _check_lmi_size(plant)
+    d = _design(args, plant)
     if args.dt_controller is not None:
         return _certify_sampled(args, d)
     c = certify(d, alpha=args.alpha, w_max=args.w_max)
@@ -392,14 +400,14 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from .simulate import simulate
 
     check_target(args.out, force=args.force)
-    d = _design(args)
-    plant = d.plant
+    plant = _plant(args)
     if args.dt_controller is None:
         dt = args.dt if args.dt is not None else args.t_final / 1000.0
         _check_simulation_size(args.t_final, dt, plant, 2, "shorten --t-final or raise --dt")
     dist = parse_disturbance(args.disturbance, plant)
     if getattr(dist, "alpha", None) is not None:  # the check certifies the design
         _check_lmi_size(plant)
+    d = _design(args, plant)
     x0 = _parse_vector(args.x0, "--x0") if args.x0 else [0.0] * plant.n
     if args.dt_controller is not None:
         return _simulate_sampled(args, d, dist, x0)
@@ -672,12 +680,33 @@ def _check_samples_file(spec: str) -> None:
 
 
 def _check_lmi_size(plant: Any) -> None:
-    """Refuse a plant whose state LMIs (the certificate's (M0, beta0)) cannot fit in memory."""
+    """Refuse a plant whose state LMIs (the certificate's (M0, beta0)) cannot fit in memory;
+    ``plant`` is a plant or a model (with ``n``), or a plant file's path (peeked at)."""
+    n = plant.n if hasattr(plant, "n") else _states_of_file(plant)
+    if n is None:
+        return
     resources.require(
-        resources.state_lmi_bytes(plant.n),
-        f"certifying a {plant.n}-state plant (an LMI in its {plant.n} x {plant.n} matrix P)",
+        resources.state_lmi_bytes(n),
+        f"certifying a {n}-state plant (an LMI in its {n} x {n} matrix P)",
         "reduce the model (e.g. a balanced truncation) before certifying it",
     )
+
+
+def _states_of_file(model: str) -> int | None:
+    """The number of rows of A in a .json/.toml plant file (None for anything else: the
+    loader names what is wrong), read before the file is loaded as a model."""
+    import tomllib
+
+    path = Path(model)
+    if path.suffix.lower() not in (".json", ".toml") or not path.is_file():
+        return None
+    try:
+        text = path.read_text(encoding="utf-8")
+        data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
+    except (OSError, ValueError, RecursionError):
+        return None
+    rows = data.get("A") if isinstance(data, dict) else None
+    return len(rows) if isinstance(rows, list) and rows else None
 
 
 #: the sizes of the smallest plant (n = m = nw = 1), for a bound before the model is loaded
@@ -737,6 +766,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     )
     if args.mat is not None and not mat_inside:
         check_file_target(args.mat, force=args.force)
+    _check_lmi_size(args.model)  # before the plant file is loaded
     model = load_model(args.model, **_parse_set(args.set))
     _check_lmi_size(model)
     with Progress("sweep", quiet=args.quiet) as progress:
@@ -790,21 +820,18 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     speeds = _parse_speeds(args.speeds)  # refused before the heavy imports when too large
     _check_samples_file(args.disturbance)
+    fix = "shorten --t-final, raise --dt or use fewer speeds"
+    _check_simulation_size(args.t_final, args.dt, _SMALLEST, speeds.size + 3, fix)
     from .output import check_target
     from .progress import Progress
     from .report import report
     from .symbolic import load_model
 
     check_target(args.out, force=args.force)
+    _check_lmi_size(args.model)  # before the plant file is loaded
     model = load_model(args.model, **_parse_set(args.set))
     _check_lmi_size(model)
-    _check_simulation_size(
-        args.t_final,
-        args.dt,
-        model,
-        speeds.size + 3,
-        "shorten --t-final, raise --dt or use fewer speeds",
-    )
+    _check_simulation_size(args.t_final, args.dt, model, speeds.size + 3, fix)
     with Progress("report", quiet=args.quiet) as progress:
         r = report(
             args.model,
