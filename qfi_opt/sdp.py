@@ -1,11 +1,13 @@
 """Many instances of one parametrised cvxpy problem solved in a single Clarabel call.
 
 A problem is formulated once in cvxpy with ``Parameter`` data (DPP). Its Clarabel data (A, b, c)
-are affine in the parameter values, so the affine map is read off cvxpy's own
-``get_problem_data`` at the zero and unit parameter vectors, once per problem shape. N instances
-then become one block-diagonal conic problem, solved by one Clarabel call; the solution of each
-block is mapped back to the cvxpy variables by a linear map calibrated with cvxpy's
-``unpack_results``. When the joint solve does not end as ``Solved``, every block is solved on
+are affine in the parameter values, so the affine map is read once per problem shape off the
+parametrised cone program cvxpy compiles (``get_problem_data(...)[0]["param_prob"]``) and
+checked against cvxpy's own data at a random parameter value (probing cvxpy at the zero and
+unit parameter vectors is the fallback). N instances then become one block-diagonal conic
+problem, solved by one Clarabel call; the solution of each block is mapped back to the cvxpy
+variables by a linear map read off cvxpy's ``unpack_results`` (a selection of entries,
+confirmed at a random point; calibrated column by column otherwise). When the joint solve does not end as ``Solved``, every block is solved on
 its own, so each instance gets its own status.
 """
 
@@ -20,6 +22,7 @@ import clarabel
 import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
+from cvxpy.lin_ops.lin_op import CONSTANT_ID
 from cvxpy.reductions.solvers.conic_solvers.clarabel_conif import dims_to_solver_cones
 from numpy.typing import NDArray
 
@@ -88,15 +91,76 @@ class BatchSDP:
         self.params = list(params)
         self.outputs = dict(outputs)
         self._sizes = [int(p.size) for p in self.params]
+        data, self._chain, self._inverse = self._data_at(np.zeros(sum(self._sizes)))
+        self.cones = dims_to_solver_cones(data["dims"])
+        self.m, self.nx = data["A"].shape
+        if not self._read_tensor(data) or not self._check_map():
+            self._probe_map(data)
+        # x -> variables: affine, calibrated through cvxpy's own unpacking
+        self._inverse[-1].solver_options = {}
+        self._out_off, self._out_map = self._unpack_map()
+
+    def _read_tensor(self, data: dict[str, Any]) -> bool:
+        """Read the affine map theta -> (A, b, c) off cvxpy's parametrised cone program.
+
+        ``data["param_prob"]`` holds the Clarabel-formatted tensors: ``A`` (m (nx + 1), p + 1),
+        each column the flattened (column-major) [A | b] of one parameter entry (the last one
+        the constant), with Clarabel's A the negative of its first nx columns; ``q``
+        (nx + 1, p + 1) likewise for c. Returns False when the layout is not the one expected
+        (the map is then probed instead).
+        """
+        pp = data.get("param_prob")
+        try:
+            id_col = dict(pp.param_id_to_col)  # type: ignore[union-attr]
+            T, q = sp.csc_matrix(pp.A), sp.csc_matrix(pp.q)  # type: ignore[union-attr]
+            cols = [
+                c
+                for prm, k in zip(self.params, self._sizes, strict=True)
+                for c in range(id_col[prm.id], id_col[prm.id] + k)
+            ]
+            cols.append(id_col[CONSTANT_ID])
+        except (AttributeError, KeyError, TypeError, ValueError):
+            return False
+        m, nx = self.m, self.nx
+        if T.shape[0] != m * (nx + 1) or q.shape[0] != nx + 1 or len(set(cols)) != len(cols):
+            return False
+        T = sp.coo_matrix(T[:, cols])
+        row, col = T.row % m, T.row // m
+        in_A = col < nx
+        key = row[in_A] * nx + col[in_A]
+        uniq, pos = np.unique(key, return_inverse=True)
+        self._rows, self._cols = (uniq // nx).astype(np.int64), (uniq % nx).astype(np.int64)
+        vals = np.zeros((len(cols), uniq.size))
+        np.add.at(vals, (T.col[in_A], pos), -T.data[in_A])
+        bs = np.zeros((len(cols), m))
+        np.add.at(bs, (T.col[~in_A], row[~in_A]), T.data[~in_A])
+        cs = q[:nx, :].T.toarray()
+        self._A0, self._Ak = vals[-1], vals[:-1]
+        self._b0, self._bk = bs[-1], bs[:-1]
+        self._c0, self._ck = cs[-1], cs[:-1]
+        return True
+
+    def _check_map(self) -> bool:
+        """The map read off the tensor reproduces cvxpy's own data at a random parameter value."""
+        theta = np.random.default_rng(0).uniform(0.5, 2.0, sum(self._sizes))
+        data, _, _ = self._data_at(theta)
+        A = sp.csc_matrix(
+            (self._A0 + theta @ self._Ak, (self._rows, self._cols)), shape=(self.m, self.nx)
+        )
+        ref = sp.csc_matrix(data["A"])
+        tol = 1e-12 * max(1.0, float(abs(ref).max()) if ref.nnz else 1.0)
+        return (
+            abs(A - ref).max() <= tol
+            and np.abs(self._b0 + theta @ self._bk - data["b"]).max() <= tol
+            and np.abs(self._c0 + theta @ self._ck - data["c"]).max() <= tol
+        )
+
+    def _probe_map(self, base: dict[str, Any]) -> None:
+        """The map theta -> (A, b, c) by probing cvxpy at theta = 0 and at every unit vector."""
         p = sum(self._sizes)
-        datas = [self._data_at(np.zeros(p))]
-        self._chain, self._inverse = datas[0][1], datas[0][2]
-        datas += [self._data_at(np.eye(p)[k]) for k in range(p)]
-        base = datas[0][0]
-        self.cones = dims_to_solver_cones(base["dims"])
-        self.m, self.nx = base["A"].shape
+        datas = [base] + [self._data_at(np.eye(p)[k])[0] for k in range(p)]
         entries: dict[tuple[int, int], int] = {}
-        coo = [sp.coo_matrix(d[0]["A"]) for d in datas]
+        coo = [sp.coo_matrix(d["A"]) for d in datas]
         for M in coo:
             for r, c in zip(M.row.tolist(), M.col.tolist(), strict=True):
                 entries.setdefault((r, c), len(entries))
@@ -107,16 +171,36 @@ class BatchSDP:
             idx = [entries[(r, c)] for r, c in zip(M.row.tolist(), M.col.tolist(), strict=True)]
             np.add.at(vals[j], idx, M.data)
         self._A0, self._Ak = vals[0], vals[1:] - vals[0]
-        bs = np.array([d[0]["b"] for d in datas])
-        cs = np.array([d[0]["c"] for d in datas])
+        bs = np.array([d["b"] for d in datas])
+        cs = np.array([d["c"] for d in datas])
         self._b0, self._bk = bs[0], bs[1:] - bs[0]
         self._c0, self._ck = cs[0], cs[1:] - cs[0]
-        # x -> variables: affine, calibrated through cvxpy's own unpacking
-        self._inverse[-1].solver_options = {}
+
+    def _unpack_map(self) -> tuple[dict[str, Array], dict[str, Any]]:
+        """The affine map x -> output variables, as offsets and (sparse) matrices.
+
+        cvxpy's unpacking of a variable is a selection of entries of x (a symmetric matrix
+        repeats its triangle): that is tried first, from two unpackings, and confirmed at a
+        random x; otherwise the map is calibrated column by column.
+        """
         off = self._unpack(np.zeros(self.nx))
-        cols = [self._unpack(np.eye(self.nx)[j]) for j in range(self.nx)]
-        self._out_off = off
-        self._out_map = {k: np.stack([c[k] - off[k] for c in cols], axis=-1) for k in off}
+        ramp = self._unpack(np.arange(1.0, self.nx + 1.0))
+        x = np.random.default_rng(1).uniform(1.0, 2.0, self.nx)
+        trial = self._unpack(x)
+        maps: dict[str, Any] = {}
+        for k, r in ramp.items():
+            idx = np.rint(r).astype(np.int64) - 1
+            sel = (off[k] == 0) & (r == idx + 1.0) & (idx >= 0) & (idx < self.nx)
+            if sel.all() and np.array_equal(trial[k], x[idx]):
+                maps[k] = sp.csr_matrix(
+                    (np.ones(idx.size), (np.arange(idx.size), idx)), shape=(idx.size, self.nx)
+                )
+        if len(maps) < len(off):
+            cols = [self._unpack(np.eye(self.nx)[j]) for j in range(self.nx)]
+            for k in off:
+                if k not in maps:
+                    maps[k] = np.stack([c[k] - off[k] for c in cols], axis=-1)
+        return off, maps
 
     def _set(self, theta: Array) -> None:
         k = 0
@@ -176,9 +260,9 @@ class BatchSDP:
         cv = self._c0[None, :] + theta @ self._ck
         X, status, iters, time = self._solve_blocks(Av, bv, cv)
         values_out = {
-            k: (X @ M.T + self._out_off[k]).reshape(N, *self.outputs[k].shape, order="F")
-            if self.outputs[k].shape
-            else (X @ M.T + self._out_off[k]).reshape(N)
+            k: np.asarray((M @ X.T).T + self._out_off[k]).reshape(
+                N, *self.outputs[k].shape, order="F"
+            )
             for k, M in self._out_map.items()
         }
         return BatchResult(status, values_out, iters, time)
