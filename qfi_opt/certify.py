@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from . import lmi
 from .design import Design
 from .errors import InfeasibleError, InputError, SolverError, option
+from .lyapunov import solve_lyapunov
 from .verify import (
     TINY,
     Enclosure,
@@ -258,24 +259,10 @@ def _abscissa(F: Array) -> Array:
 
 
 def lyapunov_many(F: Array) -> Array:
-    """P with F'P + PF = -I for each F of the stack (batched Kronecker solve); nan where singular."""
-    N, n, _ = F.shape
-    eye = np.eye(n)
-    Ft = F.transpose(0, 2, 1)
-    # column-major vec: (I kron F' + F' kron I) vec(P) = -vec(I)
-    op = (np.einsum("ij,nkl->nikjl", eye, Ft) + np.einsum("nij,kl->nikjl", Ft, eye)).reshape(
-        N, n * n, n * n
-    )
-    rhs = np.broadcast_to(-eye.reshape(n * n, 1), (N, n * n, 1))
-    with np.errstate(all="ignore"):
-        try:
-            P = np.linalg.solve(op, rhs).reshape(N, n, n).transpose(0, 2, 1)
-        except np.linalg.LinAlgError:
-            P = np.stack(
-                [np.linalg.lstsq(o, r, rcond=None)[0] for o, r in zip(op, rhs, strict=True)]
-            )
-            P = P.reshape(N, n, n).transpose(0, 2, 1)
-    return np.where(np.isfinite(P), 0.5 * (P + P.transpose(0, 2, 1)), np.nan)
+    """P with F'P + PF = -I for each F of the stack (:func:`qfi_opt.lyapunov.solve_lyapunov`);
+    NaN where singular."""
+    n = F.shape[-1]
+    return solve_lyapunov(np.asarray(F, dtype=np.float64).transpose(0, 2, 1), -np.eye(n))
 
 
 def _search(value: Any, grid: Array, steps: int, lo_end: float, hi_end: float) -> None:
@@ -303,7 +290,19 @@ def _search(value: Any, grid: Array, steps: int, lo_end: float, hi_end: float) -
         a, b = new_a, new_b
 
 
-#: Decay-rate search: beta = theta * s, theta on this grid in (0, 1), then golden steps.
+#: Lyapunov-equation candidates of the decay search: P with (F - beta I)'P + P(F - beta I) = -I
+#: at beta = theta s (s the spectral abscissa) for theta on this grid; they also locate the theta
+#: around which the decay-rate LMI is solved.
+_LYAP_THETA = np.linspace(0.04, 0.96, 24)
+#: The decay-rate LMI is solved at three values of theta this far apart around the best
+#: Lyapunov-equation theta, then once at the vertex of the parabola through their log(M / |beta|).
+_REFINE_STEP = 0.1
+_THETA_LO, _THETA_HI = 0.005, 0.995
+#: Up to this size (an SDP costs about a millisecond) the decay-rate LMI is searched over theta
+#: by a scan of ``_THETA_GRID`` and ``_THETA_STEPS`` golden-section steps (24 solves); above it
+#: (mid-size plants, where each solve costs about as much as everything else together) by
+#: :func:`_refine` around the best Lyapunov-equation theta (at most 4 solves).
+_GOLDEN_MAX_N = 6
 _THETA_GRID = np.array([0.05, 0.2, 0.4, 0.6, 0.75, 0.87, 0.95, 0.99])
 _THETA_STEPS = 14
 #: A "coarse" search runs the full one at this many anchors and interpolates their best theta.
@@ -318,17 +317,70 @@ class _DecaySearch:
         self.est = np.full(self.size, np.inf)
         self.theta = np.full(self.size, np.nan)
         self.P = np.broadcast_to(np.eye(F.shape[1]), F.shape).copy()
+        self.solves = 0
 
-    def __call__(self, theta: Array) -> Array:
-        res = lmi.decay_lmi(self.F, theta * self.s)
+    def __call__(self, theta: Array, only: NDArray[np.bool_] | None = None) -> Array:
+        """M / |beta| (float estimate) of the LMI's P at each theta (inf where not solved);
+        ``only``: solve for these instances alone (the others get inf)."""
+        sel = np.arange(self.size) if only is None else np.flatnonzero(only)
+        r = np.full(self.size, np.inf)
+        if sel.size == 0:
+            return r
+        F, th = self.F[sel], theta[sel]
+        res = lmi.decay_lmi(F, th * self.s[sel])
+        self.solves += 1
         P = res.values["P"]
-        beta, M = _estimate(self.F, P)
+        beta, M = _estimate(F, P)
         with np.errstate(invalid="ignore", divide="ignore"):
-            r = np.where(res.ok & (beta < 0), M / np.abs(beta), np.inf)
-        r = np.where(np.isfinite(r), r, np.inf)
-        better = r < self.est
-        self.est[better], self.P[better], self.theta[better] = r[better], P[better], theta[better]
+            rs = np.where(res.ok & (beta < 0), M / np.abs(beta), np.inf)
+        rs = np.where(np.isfinite(rs), rs, np.inf)
+        better = rs < self.est[sel]
+        k = sel[better]
+        self.est[k], self.P[k], self.theta[k] = rs[better], P[better], th[better]
+        r[sel] = rs
         return r
+
+
+def _shifted_lyapunov(F: Array, s: Array) -> tuple[Array, Array]:
+    """The best Lyapunov-equation candidate of each F (N, n, n) over ``_LYAP_THETA``, by float
+    estimate of M / |beta|: its P (N, n, n) and its theta (N,) (nan where none is finite)."""
+    N, n, _ = F.shape
+    G = _LYAP_THETA.size
+    eye = np.eye(n)
+    Fs = F[:, None] - (_LYAP_THETA[None, :, None, None] * s[:, None, None, None]) * eye
+    P = solve_lyapunov(Fs.transpose(0, 1, 3, 2).reshape(N * G, n, n), -eye)
+    finite = np.isfinite(P).all(axis=(1, 2))
+    P[~finite] = eye
+    beta, M = _estimate(np.repeat(F, G, axis=0), P)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.where(finite & (beta < 0), M / np.abs(beta), np.inf)
+    r = np.where(np.isfinite(r), r, np.inf).reshape(N, G)
+    k = np.argmin(r, axis=1)
+    theta = np.where(np.isfinite(r[np.arange(N), k]), _LYAP_THETA[k], np.nan)
+    return P.reshape(N, G, n, n)[np.arange(N), k], theta
+
+
+def _refine(run: _DecaySearch, theta0: Array) -> None:
+    """At most four decay-rate LMI solves per instance around theta0 (its best Lyapunov theta;
+    0.5 where none): three ``_REFINE_STEP`` apart, then one at the vertex of the parabola through
+    their log(M / |beta|) (or one step beyond the best end when they have no minimum inside)."""
+    h = _REFINE_STEP
+    mid = np.clip(np.where(np.isfinite(theta0), theta0, 0.5), _THETA_LO + h, _THETA_HI - h)
+    x = np.stack([mid - h, mid, mid + h])
+    y = np.stack([run(xi) for xi in x])
+    with np.errstate(all="ignore"):
+        ly = np.log(y)
+        curv = ly[0] - 2.0 * ly[1] + ly[2]
+        vertex = mid + h * (ly[0] - ly[2]) / (2.0 * curv)
+    kbest = np.argmin(y, axis=0)
+    xb = x[kbest, np.arange(run.size)]
+    beyond = np.where(kbest == 0, xb - h, np.where(kbest == 2, xb + h, np.nan))
+    inside = np.isfinite(ly).all(axis=0) & (curv > 0)
+    v = np.where(inside, np.clip(vertex, mid - 2 * h, mid + 2 * h), beyond)
+    v = np.clip(v, _THETA_LO, _THETA_HI)
+    need = np.isfinite(v) & (np.abs(v - xb) > 0.2 * h) & np.isfinite(y.min(axis=0))
+    if need.any():
+        run(np.where(need, v, xb), need)
 
 
 def _balancing(mid: Array) -> Array:
@@ -393,11 +445,15 @@ def decay_bounds(F: Enclosure, *, search: Search = "full") -> DecayBounds:
 
     Candidates: P = I (proves M = 1 when the symmetric part of F is negative definite; optimal
     when it proves beta = the spectral abscissa s), the Lyapunov equation's P (F'P + PF = -I),
-    and the decay-rate LMI at beta = theta s for theta in (0, 1). ``search``: "full" scans 8
-    values of theta and refines by golden section (14 steps); "coarse" runs the full search at
-    3 anchors of the stack and one LMI solve per instance at the anchors' interpolated best
-    theta; "none" only P = I and the Lyapunov P. The search ranks candidates by float estimates;
-    the best is verified rigorously. Matrices that are not Hurwitz come back unverified.
+    the Lyapunov equations' P at beta = theta s ((F - beta I)'P + P(F - beta I) = -I for 24
+    values of theta in (0, 1), :func:`_shifted_lyapunov`), and the decay-rate LMI (smallest
+    cond(P) at a fixed beta): "full" scans 8 values of theta and refines by golden section (14
+    steps) for n <= 6, and for larger n solves it at most four times per instance around the best
+    Lyapunov-equation theta (:func:`_refine`: three values of theta 0.1 apart, then the vertex of
+    a parabola); "coarse" runs the full search at 3 anchors of the stack and one LMI solve per instance at the
+    anchors' interpolated best theta; "none" only P = I and F'P + PF = -I. The search ranks
+    candidates by float estimates; every candidate kept is verified rigorously. Matrices that are
+    not Hurwitz come back unverified.
 
     A Hurwitz matrix for which nothing verifies (a badly scaled one: its Lyapunov matrices are
     too ill-conditioned for a float64 proof) is certified in balanced coordinates D^-1 F D
@@ -434,13 +490,16 @@ def _decay_bounds(F: Enclosure, search: Search) -> DecayBounds:
     idx = np.flatnonzero(unfinished())
     if search == "none" or idx.size == 0:
         return best
-    run = _DecaySearch(F.mid[idx], s[idx])
+    Fi = Enclosure(F.mid[idx], F.rad[idx])
+    run = _DecaySearch(Fi.mid, s[idx])
     if search == "full" or idx.size <= 2 * _ANCHORS:
-        _search(run, _THETA_GRID, _THETA_STEPS, 0.0, 0.999)
+        P_shift, theta0 = _shifted_lyapunov(Fi.mid, s[idx])
+        best = best.merge(idx, verify_decay(Fi, P_shift, "Lyapunov equation (shifted)"))
+        _lmi_search(run, theta0)
     else:
         anchors = np.unique(np.linspace(0, idx.size - 1, _ANCHORS).round().astype(int))
         probe = _DecaySearch(run.F[anchors], run.s[anchors])
-        _search(probe, _THETA_GRID, _THETA_STEPS, 0.0, 0.999)
+        _lmi_search(probe, _shifted_lyapunov(probe.F, probe.s)[1] if n > _GOLDEN_MAX_N else None)
         ok = np.isfinite(probe.theta)
         theta = (
             np.interp(np.arange(idx.size), anchors[ok], probe.theta[ok])
@@ -448,8 +507,16 @@ def _decay_bounds(F: Enclosure, search: Search) -> DecayBounds:
             else np.full(idx.size, 0.6)
         )
         run(theta)
-    cand = verify_decay(Enclosure(F.mid[idx], F.rad[idx]), run.P, "decay-rate LMI")
-    return best.merge(idx, cand)
+    return best.merge(idx, verify_decay(Fi, run.P, "decay-rate LMI"))
+
+
+def _lmi_search(run: _DecaySearch, theta0: Array | None) -> None:
+    """The decay-rate LMI over theta: golden section up to ``_GOLDEN_MAX_N``, else
+    :func:`_refine` around theta0 (the best Lyapunov-equation theta of each instance)."""
+    if run.F.shape[1] <= _GOLDEN_MAX_N or theta0 is None:
+        _search(run, _THETA_GRID, _THETA_STEPS, 0.0, 0.999)
+    else:
+        _refine(run, theta0)
 
 
 def decay_bound(F_enc: Enclosure, *, search: bool = True) -> DecayBound:
@@ -489,22 +556,13 @@ def ellipsoid_Q(F: Array, lam: Array, n: int, eps: float = 1e-8) -> Array:
     to leave room for an enclosure's radius) gives the LMI's optimum at this rate in closed form.
     Stacks: F (N, nz, nz), lam (N,).
     """
-    N, nz, _ = F.shape
+    nz = F.shape[1]
     nw = nz - n
     G = np.vstack([np.zeros((n, nw)), -np.eye(nw)])
     Ft = F + 0.5 * lam[:, None, None] * np.eye(nz)
-    C = -(G @ G.T + eps * np.eye(nz))[None] / lam[:, None, None]
-    eye = np.eye(nz)
-    op = (np.einsum("ij,nkl->nikjl", eye, Ft) + np.einsum("nij,kl->nikjl", Ft, eye)).reshape(
-        N, nz * nz, nz * nz
-    )
     with np.errstate(all="ignore"):
-        try:
-            Q = np.linalg.solve(op, C.transpose(0, 2, 1).reshape(N, nz * nz, 1))
-        except np.linalg.LinAlgError:
-            return np.full((N, nz, nz), np.nan)
-    Q = Q.reshape(N, nz, nz).transpose(0, 2, 1)
-    return 0.5 * (Q + Q.transpose(0, 2, 1))
+        C = -(G @ G.T + eps * np.eye(nz))[None] / lam[:, None, None]
+    return solve_lyapunov(Ft, C)
 
 
 #: Strictness margins tried, in turn, when a candidate ellipsoid does not verify (the first is
