@@ -238,27 +238,19 @@ def ellipsoid_lmi(F: Array, lam: Array, n: int) -> BatchResult:
 def common_lyapunov(mats: Sequence[Array], betas: Sequence[float]) -> list[Array | None]:
     """For each beta: one P >= I with M'P + PM <= 2 beta P - delta I for every M, cond(P) smallest.
 
-    Built once (beta is a cvxpy Parameter, so later solves reuse the compiled problem); returns
-    None for a beta whose LMI was not solved.
+    The LMI of :func:`vertex_decay_lmi` (its template is built once per matrix size and number
+    of matrices, so later calls reuse the compiled problem), one Clarabel solve per beta;
+    returns None for a beta whose LMI was not solved.
     """
-    nz = mats[0].shape[0]
-    P, t = cp.Variable((nz, nz), symmetric=True), cp.Variable()
-    beta = cp.Parameter()
-    eye = np.eye(nz)
-    delta = DELTA * float(max(1.0, max(np.abs(M).max() for M in mats)))
-    cons = [P >> eye, P << t * eye]
-    cons += [_sym(M.T @ P + P @ M - 2 * beta * P) << -delta * eye for M in mats]
-    prob = cp.Problem(cp.Minimize(t), cons)
+    F = np.broadcast_to(
+        np.stack([np.asarray(M, dtype=np.float64) for M in mats]),
+        (len(betas), len(mats), *np.shape(mats[0])),
+    )
+    res = vertex_decay_lmi(F, np.asarray(betas, dtype=np.float64))
     out: list[Array | None] = []
-    for b in betas:
-        beta.value = float(b)
-        try:
-            _solve_plain(prob, f"common Lyapunov LMI (beta = {b:.4g})")
-        except (InfeasibleError, SolverError):
-            out.append(None)
-            continue
-        Pv = np.asarray(P.value, dtype=np.float64)
-        out.append(0.5 * (Pv + Pv.T))
+    for k, status in enumerate(res.status):
+        Pv = res.values["P"][k]
+        out.append(0.5 * (Pv + Pv.T) if status == "Solved" else None)
     return out
 
 
