@@ -115,11 +115,14 @@ def _observer_template(n: int, nw: int, bounded: bool) -> BatchSDP:
     Bw, decay, delta = cp.Parameter((n, nw)), cp.Parameter(), cp.Parameter()
     params = [Bw, decay, delta]
     P, Z, t = cp.Variable((nw, nw), symmetric=True), cp.Variable((nw, n)), cp.Variable()
-    cons = [
-        P >> np.eye(nw),
-        _sym(Z @ Bw) - decay * P >> delta * np.eye(nw),
-        cp.bmat([[t * np.eye(nw), Z], [Z.T, t * np.eye(n)]]) >> 0,
-    ]
+    # ||Z|| <= t as [[t I, Z], [Z', t I]] >= 0; for one disturbance Z is a row and that LMI is
+    # the second-order cone ||Z||_2 <= t (the same set, solved without a PSD cone)
+    norm = (
+        cp.norm(cp.vec(Z, order="F"), 2) <= t
+        if nw == 1
+        else cp.bmat([[t * np.eye(nw), Z], [Z.T, t * np.eye(n)]]) >> 0
+    )
+    cons = [P >> np.eye(nw), _sym(Z @ Bw) - decay * P >> delta * np.eye(nw), norm]
     if bounded:
         gmax = cp.Parameter()
         params.append(gmax)
