@@ -1,7 +1,8 @@
 """design + certify of mid-size random plants against ONE cvxpy + Clarabel solve of the decay LMI.
 
 For each n, in a fresh subprocess (so its peak memory is its own): a seeded random matched plant
-(A n x n and B n x 2 standard normal, Bw = B T), ``qfi_opt.design(plant, Q=I, R=I)`` then
+(A n x n standard normal divided by sqrt(n), so its spectrum stays O(1) as n grows; B n x 2
+standard normal; Bw = B T), ``qfi_opt.design(plant, Q=I, R=I)`` then
 ``qfi_opt.certify(design, alpha=0.1)``, timed together; then the peer, timed in the same process:
 one cvxpy problem of the n x n decay-rate LMI of the same closed loop F = A + B K (P >= I,
 P <= t I, F'P + PF - 2 beta P <= -1e-6 I, minimise t, beta = s / 2 with s the spectral abscissa
@@ -37,7 +38,7 @@ def plant(n: int, k: int = 0):  # type: ignore[no-untyped-def]
     import qfi_opt
 
     rng = np.random.default_rng([SEED, n, k])
-    A = rng.standard_normal((n, n))
+    A = rng.standard_normal((n, n)) / math.sqrt(n)  # spectral radius ~1 at every n
     B = rng.standard_normal((n, 2))
     T = rng.standard_normal((2, 2))
     return qfi_opt.LinearPlant(A, B, B @ T, name=f"random n={n} #{k}")

@@ -16,6 +16,8 @@ non-finite entry gets NaN.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
@@ -75,7 +77,8 @@ def _kronecker(A: Array, C: Array) -> Array:
 
 def _bartels_stewart(A: Array, C: Array) -> Array:
     """One matrix by scipy's Bartels-Stewart solver; NaN where it fails or the result overflows."""
-    with np.errstate(all="ignore"):
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # near-singular: scipy perturbs A
         try:
             X = scipy.linalg.solve_continuous_lyapunov(A, C)
         except (ValueError, np.linalg.LinAlgError, scipy.linalg.LinAlgError):
