@@ -1,8 +1,8 @@
 """design + certify of mid-size random plants against ONE cvxpy + Clarabel solve of the decay LMI.
 
 For each n, in a fresh subprocess (so its peak memory is its own): a seeded random matched plant
-(A n x n standard normal divided by sqrt(n), so its spectrum stays O(1) as n grows; B n x 2
-standard normal; Bw = B T), ``qfi_opt.design(plant, Q=I, R=I)`` then
+(A n x n standard normal divided by sqrt(n), so its spectrum stays O(1) as n grows; B n x m
+standard normal with m = max(2, n // 4) inputs; Bw = B T, T m x 2), ``qfi_opt.design(plant, Q=I, R=I)`` then
 ``qfi_opt.certify(design, alpha=0.1)``, timed together; then the peer, timed in the same process:
 one cvxpy problem of the n x n decay-rate LMI of the same closed loop F = A + B K (P >= I,
 P <= t I, F'P + PF - 2 beta P <= -1e-6 I, minimise t, beta = s / 2 with s the spectral abscissa
@@ -32,6 +32,12 @@ TARGET = 5.0
 TIMEOUT = 3600.0
 
 
+def inputs(n: int) -> int:
+    """Inputs of the random plant of size n (with 2 inputs, random plants of n >= 40 states are
+    so nearly uncontrollable that their LQR solution does not verify)."""
+    return max(2, n // 4)
+
+
 def plant(n: int, k: int = 0):  # type: ignore[no-untyped-def]
     import numpy as np
 
@@ -39,8 +45,9 @@ def plant(n: int, k: int = 0):  # type: ignore[no-untyped-def]
 
     rng = np.random.default_rng([SEED, n, k])
     A = rng.standard_normal((n, n)) / math.sqrt(n)  # spectral radius ~1 at every n
-    B = rng.standard_normal((n, 2))
-    T = rng.standard_normal((2, 2))
+    m = inputs(n)
+    B = rng.standard_normal((n, m))
+    T = rng.standard_normal((m, 2))
     return qfi_opt.LinearPlant(A, B, B @ T, name=f"random n={n} #{k}")
 
 
@@ -76,7 +83,7 @@ def child(n: int) -> int:
 
     _common.reset_peak_rss()
     t0 = time.perf_counter()
-    d = qfi_opt.design(p, Q=np.eye(n), R=np.eye(2))
+    d = qfi_opt.design(p, Q=np.eye(n), R=np.eye(inputs(n)))
     t1 = time.perf_counter()
     c = qfi_opt.certify(d, alpha=ALPHA)
     t2 = time.perf_counter()
@@ -110,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     sizes = args.n or ([12, 20] if args.quick else [12, 20, 30, 40, 60])
     _common.print_machine(lqr_backend=False, memory=True)
     print(
-        f"random matched plants (seed [{SEED}, n, 0]), Q = I, R = I, alpha = {ALPHA}; one fresh "
+        f"random matched plants (seed [{SEED}, n, 0]; A / sqrt(n), m = max(2, n // 4) inputs, "
+        f"nw = 2), Q = I, R = I, alpha = {ALPHA}; one fresh "
         "subprocess per n; peer = one cvxpy + Clarabel solve of the n x n decay LMI"
     )
     hdr = (
