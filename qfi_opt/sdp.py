@@ -49,22 +49,21 @@ def _cone_rows(cone: Any) -> int | None:
     return None
 
 
-def small_psd_as_soc(A: sp.csc_matrix, b: Array, cones: list[Any]) -> tuple[Any, Array, list[Any]]:
-    """The same conic constraints with every 2 x 2 PSD cone as a second-order cone (exact).
+def soc_transform(cones: list[Any]) -> tuple[sp.csc_matrix, list[Any]] | None:
+    """T and the new cones that pass every 2 x 2 (and 1 x 1) PSD cone as a second-order
+    (nonnegative) cone, or None when there is no such cone or a cone type not handled here.
 
     [[a, c], [c, d]] >= 0 if and only if (a + d, a - d, 2 c) is in the second-order cone
-    (a + d >= ||(a - d, 2 c)||, as a d >= c^2 and a, d >= 0); Clarabel's rows of the PSD cone are
-    (a, sqrt(2) c, d), so the rows s of each such cone become T s with T = [[1, 0, 1],
-    [1, 0, -1], [0, sqrt(2), 0]], in A and b alike (s = b - A x becomes T s = T b - T A x); a
-    1 x 1 PSD cone is a nonnegative one. x is unchanged. Clarabel's second-order cones need no
-    eigendecompositions: a stack of 2 x 2 LMIs solves about 3 times faster. Returned unchanged
-    when there is no such cone or a cone of a type not handled here.
+    (a + d >= ||(a - d, 2 c)||, i.e. a, d >= 0 and a d >= c^2); Clarabel's rows of the PSD cone
+    are (a, sqrt(2) c, d), so the rows s of each such cone become T s with T = [[1, 0, 1],
+    [1, 0, -1], [0, sqrt(2), 0]] (s = b - A x in K becomes T s = T b - T A x in K'); a 1 x 1 PSD
+    cone is a nonnegative one. x is unchanged.
     """
+    if not any(isinstance(c, clarabel.PSDTriangleConeT) and c.dim <= 2 for c in cones):
+        return None
     rows = [_cone_rows(c) for c in cones]
-    if any(r is None for r in rows) or not any(
-        isinstance(c, clarabel.PSDTriangleConeT) and c.dim <= 2 for c in cones
-    ):
-        return A, b, cones
+    if any(r is None for r in rows):
+        return None
     starts = np.cumsum([0, *rows[:-1]])
     new: list[Any] = []
     blocks = []
@@ -85,7 +84,17 @@ def small_psd_as_soc(A: sp.csc_matrix, b: Array, cones: list[Any]) -> tuple[Any,
     ti = np.concatenate([ident, r0, r0, r0 + 1, r0 + 1, r0 + 2])
     tj = np.concatenate([ident, r0, r0 + 2, r0, r0 + 2, r0 + 1])
     tv = np.concatenate([np.ones(ident.size), one, one, one, -one, math.sqrt(2.0) * one])
-    T = sp.csc_matrix((tv, (ti, tj)), shape=(m, m))
+    return sp.csc_matrix((tv, (ti, tj)), shape=(m, m)), new
+
+
+def small_psd_as_soc(A: sp.csc_matrix, b: Array, cones: list[Any]) -> tuple[Any, Array, list[Any]]:
+    """The same conic constraints with every 2 x 2 PSD cone as a second-order cone (exact; see
+    :func:`soc_transform`). Clarabel's second-order cones need no eigendecompositions: a stack of
+    2 x 2 LMIs solves about 3 times faster. Returned unchanged when there is nothing to pass."""
+    tr = soc_transform(cones)
+    if tr is None:
+        return A, b, cones
+    T, new = tr
     return sp.csc_matrix(T @ A), np.asarray(T @ b, dtype=np.float64), new
 
 
@@ -154,6 +163,7 @@ class BatchSDP:
         self.m, self.nx = data["A"].shape
         if not self._read_tensor(data) or not self._check_map():
             self._probe_map(data)
+        self._pass_small_psd_as_soc()
         # x -> variables: affine, calibrated through cvxpy's own unpacking
         self._inverse[-1].solver_options = {}
         self._out_off, self._out_map = self._unpack_map()
@@ -212,6 +222,36 @@ class BatchSDP:
             and np.abs(self._b0 + theta @ self._bk - data["b"]).max() <= tol
             and np.abs(self._c0 + theta @ self._ck - data["c"]).max() <= tol
         )
+
+    def _pass_small_psd_as_soc(self) -> None:
+        """Apply :func:`soc_transform` to the map once, so each solve's data has no 2 x 2 PSD cone."""
+        tr = soc_transform(self.cones)
+        if tr is None:
+            return
+        T, self.cones = tr
+        p = self._Ak.shape[0]
+        vals = np.vstack([self._A0[None], self._Ak])  # (p + 1, nnz)
+        big = sp.csc_matrix(
+            (
+                vals.ravel(),
+                (
+                    np.tile(self._rows, p + 1),
+                    (self._cols[None] + self.nx * np.arange(p + 1)[:, None]).ravel(),
+                ),
+            ),
+            shape=(self.m, self.nx * (p + 1)),
+        )
+        out = sp.coo_matrix(T @ big)
+        key = out.row * self.nx + out.col % self.nx
+        uniq, pos = np.unique(key, return_inverse=True)
+        new = np.zeros((p + 1, uniq.size))
+        np.add.at(new, (out.col // self.nx, pos), out.data)
+        self._rows, self._cols = (
+            (uniq // self.nx).astype(np.int64),
+            (uniq % self.nx).astype(np.int64),
+        )
+        self._A0, self._Ak = new[0], new[1:]
+        self._b0, self._bk = np.asarray(T @ self._b0), np.asarray((T @ self._bk.T).T)
 
     def _probe_map(self, base: dict[str, Any]) -> None:
         """The map theta -> (A, b, c) by probing cvxpy at theta = 0 and at every unit vector."""
