@@ -410,13 +410,13 @@ def test_the_kw_allowance_is_checked_not_assumed(tmp_path: Path) -> None:
 def test_notes_state_what_the_bounds_need(nominal: Schedule) -> None:
     """The notes name w_max and alpha when the bounds are given, say 'stability only' when not,
     and say the certificate is for constant speeds and cars."""
-    s = schedule(load_model("four_wheel_steering"), "v", GRID, alpha=ALPHA, w_max=W_MAX,
-                 uncertain={"m": (1450.0, 1550.0)}, depth=2)  # fmt: skip
+    s = schedule(load_model("four_wheel_steering"), "v", GRID[:2], alpha=ALPHA, w_max=W_MAX,
+                 uncertain={"m": (1450.0, 1550.0)}, depth=1)  # fmt: skip
     assert s.uncertain is not None
     notes = " ".join(s.uncertain.notes)
     assert f"w_max = {W_MAX:g}" in notes and f"alpha = {ALPHA:g}" in notes
     assert "constant in time" in notes
-    s = schedule(load_model("four_wheel_steering"), "v", GRID, alpha=ALPHA,
-                 uncertain={"m": (1450.0, 1550.0)}, depth=2)  # fmt: skip
+    s = schedule(load_model("four_wheel_steering"), "v", GRID[:2], alpha=ALPHA,
+                 uncertain={"m": (1450.0, 1550.0)}, depth=1)  # fmt: skip
     assert s.uncertain is not None and "stability only" in " ".join(s.uncertain.notes)
     assert math.isinf(s.uncertain.state_bound)
