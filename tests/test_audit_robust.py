@@ -420,3 +420,25 @@ def test_notes_state_what_the_bounds_need(nominal: Schedule) -> None:
                  uncertain={"m": (1450.0, 1550.0)}, depth=1)  # fmt: skip
     assert s.uncertain is not None and "stability only" in " ".join(s.uncertain.notes)
     assert math.isinf(s.uncertain.state_bound)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_boxes_claims_hold_at_samples(nominal: Schedule, seed: int) -> None:
+    """Random boxes of mass and front stiffness (2-10 % half-widths about random cars, mostly far
+    from the nominal one), certified: the cell's beta is above the spectral abscissa and its
+    bounds above the steady states of every car sampled in it (4 x 4 x 4 samples)."""
+    rng = np.random.default_rng(200 + seed)
+    c = rng.uniform([1000.0, 15000.0], [2200.0, 90000.0])
+    h = c * rng.uniform(0.02, 0.1, 2)
+    a, b = c - h, c + h
+    wide = {"m": (1000.0, 2400.0), "kf": (15000.0, 1e5)}  # the names; the cell is the box
+    prob = _problem(nominal, wide, alpha=ALPHA, w_max=W_MAX, depth=4, refine=2)
+    (res,) = certify_cells(prob, [Cell(20.0, 25.0, a, b)])
+    assert res.verified, res.reason
+    axes = [np.linspace(20.0, 25.0, 4), np.linspace(a[0], b[0], 4), np.linspace(a[1], b[1], 4)]
+    cars = np.array(np.meshgrid(*axes, indexing="ij")).reshape(3, -1).T
+    F, G1 = point_matrices(prob, cars)
+    for k in range(len(cars)):
+        assert np.linalg.eigvals(F[k]).real.max() <= res.beta
+        px, pe = _sinusoid_peaks(F[k], G1[k], nominal.model.n)
+        assert px <= res.state_bound and pe <= res.error_bound
