@@ -26,8 +26,9 @@ Holes found (each fixed, the test failing before the fix):
 * certificate.json's regions could say "certified" with a car, or "counterexample" without one,
   and still follow the schema.
 
-Checked and found sound: the chunk invariance, the per-interval and per-box summaries, the
-failing sub-box containing its car and lying in its cell, and the bounds against steady states.
+Checked and found sound: the failing sub-box contains its car and lies in its cell; random
+boxes far from the nominal car keep their claims at samples; a corner car's loop simulated by
+cvodes follows the steady state F and G1 predict and stays inside the box's bounds.
 """
 
 from __future__ import annotations
@@ -442,3 +443,52 @@ def test_random_boxes_claims_hold_at_samples(nominal: Schedule, seed: int) -> No
         assert np.linalg.eigvals(F[k]).real.max() <= res.beta
         px, pe = _sinusoid_peaks(F[k], G1[k], nominal.model.n)
         assert px <= res.state_bound and pe <= res.error_bound
+
+
+def test_simulated_loop_of_a_corner_car_stays_inside_the_box_bounds(nominal: Schedule) -> None:
+    """The true car at a corner of a certified box, its nominal observer and law, simulated by
+    CasADi's cvodes from rest under w = w_max sin(omega t) (|dw/dt| <= alpha): after the
+    transient ||x(t)|| and ||w_hat - w|| follow the steady state predicted from F and G1 (the
+    derivation in the time domain) and stay inside the box's proven bounds."""
+    a, b = np.array([1700.0, 60000.0]), np.array([1800.0, 66000.0])
+    prob = _problem(nominal, {"m": (1000.0, 2400.0), "kf": (15000.0, 1e5)},
+                    alpha=ALPHA, w_max=W_MAX, depth=4, refine=2)  # fmt: skip
+    (res,) = certify_cells(prob, [Cell(20.0, 25.0, a, b)])
+    assert res.verified
+    car = {"v": 25.0, "m": 1800.0, "kf": 60000.0}
+    model, n, nw = nominal.model, nominal.model.n, nominal.model.nw
+    omega = ALPHA / W_MAX
+    A0, B0, Bw0 = (M[0] for M in model.linearize_many(v=car["v"]))
+    K, Kw, L = nominal.gains_at(car["v"])
+    x, p, t = ca.SX.sym("x", n), ca.SX.sym("p", nw), ca.SX.sym("t")
+    w = W_MAX * ca.sin(omega * t) * ca.DM.ones(nw)
+    w_hat = p + ca.mtimes(ca.DM(L), x)
+    u = ca.mtimes(ca.DM(K), x) + ca.mtimes(ca.DM(Kw), w_hat)
+    xdot = model.f(x, u, w, ca.DM(model.parameter_vector(model.resolve(**car))))
+    pdot = -ca.mtimes(ca.DM(L @ Bw0), w_hat) - ca.mtimes(
+        ca.DM(L), ca.mtimes(ca.DM(A0), x) + ca.mtimes(ca.DM(B0), u)
+    )
+    T_end, N = 60.0, 400
+    times = np.linspace(T_end - 2 * np.pi / omega, T_end, N)
+    dae = {"x": ca.vertcat(x, p), "t": t, "ode": ca.vertcat(xdot, pdot)}
+    sim = ca.integrator(
+        "loop",
+        "cvodes",
+        dae,
+        0.0,
+        list(times),
+        {"abstol": 1e-13, "reltol": 1e-9, "max_num_steps": 10**6},
+    )
+    Z = np.array(sim(x0=np.zeros(n + nw))["xf"]).T
+    X = Z[:, :n]
+    E = Z[:, n:] + X @ L.T - (W_MAX * np.sin(omega * times))[:, None]
+    F, G1 = point_matrices(prob, np.array([[car["v"], car["m"], car["kf"]]]))
+    G2 = np.vstack([np.zeros((n, nw)), -np.eye(nw)])
+    phasor = np.linalg.solve(
+        1j * omega * np.eye(n + nw) - F[0], (G1[0] + 1j * omega * G2) @ np.full(nw, W_MAX)
+    )
+    pred = np.imag(phasor[None, :] * np.exp(1j * omega * times)[:, None])
+    scale = np.abs(pred).max()
+    np.testing.assert_allclose(np.hstack([X, E]), pred, rtol=0, atol=1e-5 * scale)
+    assert np.linalg.norm(X, axis=1).max() <= res.state_bound
+    assert np.linalg.norm(E, axis=1).max() <= res.error_bound
