@@ -71,6 +71,7 @@ from .schedule import schedule as schedule
 from .simulate import EnvelopeCheck as EnvelopeCheck
 from .simulate import Trajectory as Trajectory
 from .simulate import simulate as simulate
+from .sweep import BatchPeaks as BatchPeaks
 from .sweep import BatchTrajectory as BatchTrajectory
 from .sweep import ScheduledTrajectory as ScheduledTrajectory
 from .sweep import SpeedProfile as SpeedProfile

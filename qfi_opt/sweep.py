@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, cast, overload
 
 import casadi as ca
 import numpy as np
@@ -34,11 +34,14 @@ from .disturbances import (
     parse_disturbance,
 )
 from .errors import InputError, SolverError
+from .peaks import BatchPeaks, check_fits, chunk_speeds
 from .plant import as_matrix
+from .scan import ScanOutputs, backend, scan
 from .schedule import Schedule
 from .simulate import ATOL, RTOL, Trajectory, output_grid, simulate
 
 __all__ = [
+    "BatchPeaks",
     "BatchTrajectory",
     "ScheduledTrajectory",
     "SpeedProfile",
@@ -100,21 +103,89 @@ def _per_speed(w: Any, schedule: Schedule, v: Array) -> list[AnyDisturbance]:
     """One disturbance per speed: a spec string built at each speed's parameters, a list of N
     library disturbances (one per speed, e.g. each speed's worst case), or w itself."""
     nw = schedule.model.nw
-    library = Disturbance | Samples | RateSamples | Function_
-    if isinstance(w, list | tuple) and w and all(isinstance(d, library) for d in w):
+    if _is_list(w):
         if len(w) != v.size:
             raise InputError(f"{len(w)} disturbances given for {v.size} speeds; give one per speed")
         return [as_disturbance(d, nw) for d in w]
     if isinstance(w, str):
-        base = schedule.model.values
-        return [
-            parse_disturbance(
-                w, _AtSpeed(schedule.model, {**base, schedule.parameter: float(vk)}, nw)
-            )
-            for vk in v
-        ]
+        return _spec_per_speed(w, schedule, v)
     d = as_disturbance(w, nw)
     return [d] * v.size
+
+
+def _spec_per_speed(spec: str, schedule: Schedule, v: Array) -> list[AnyDisturbance]:
+    """A spec string at each speed. Only "crosswind" depends on the plant's parameters: it is
+    parsed once, and its amplitude at every speed comes from one mapped CasADi evaluation of
+    the model's ``crosswind(v_w, p)`` (the per-speed parse when that is not possible)."""
+    model, nw = schedule.model, schedule.model.nw
+
+    def at(vk: float) -> AnyDisturbance:
+        return parse_disturbance(
+            spec, _AtSpeed(model, {**model.values, schedule.parameter: vk}, nw)
+        )
+
+    first = at(float(v[0]))
+    if spec.partition(":")[0].strip().lower() != "crosswind":
+        return [first] * v.size
+    amps = _crosswind_amplitudes(schedule, spec, v)
+    if (
+        amps is None
+        or not isinstance(first, Disturbance)
+        or not np.allclose(amps[0], first.amplitude, rtol=1e-13, atol=0.0)
+    ):
+        return [first, *(at(float(vk)) for vk in v[1:])]
+    return _Scaled(first, amps)
+
+
+class _Scaled(list[AnyDisturbance]):
+    """One disturbance per speed, all ``profile`` with the amplitudes ``amps`` (N, nw)."""
+
+    def __init__(self, profile: Disturbance, amps: Array):
+        cls, state = type(profile), profile.__dict__
+        items = []
+        for a in amps:  # copies of profile with another (already checked) amplitude
+            d = object.__new__(cls)
+            d.__dict__.update(state)
+            d.__dict__["amplitude"] = a
+            items.append(d)
+        super().__init__(items)
+        self.profile, self.amps = profile, amps
+
+
+def _crosswind_amplitudes(schedule: Schedule, spec: str, v: Array) -> Array | None:
+    """F_w / (m v) of ``crosswind:vw=..`` at every speed (N, nw), or None when the model's
+    crosswind function does not take CasADi symbols or gives a non-finite value."""
+    model, module = schedule.model, schedule.model.module
+    if module is None:
+        return None
+    try:
+        items = (x.strip() for x in spec.partition(":")[2].split(","))
+        v_w = float(dict(x.split("=", 1) for x in items if x)["vw"])
+        vs = ca.SX.sym("v")
+        values = {
+            q.name: (vs if q.name == schedule.parameter else model.values[q.name])
+            for q in model.parameter_info
+        }
+        g = ca.densify(ca.vertcat(module.crosswind(v_w, module.Parameters(**values))))
+        amps = np.array(ca.Function("g", [vs], [g]).map(v.size)(v[None, :]), dtype=np.float64).T
+    except Exception:  # a model function written for numbers only: the per-speed parse
+        return None
+    if amps.shape != (v.size, model.nw) or not np.all(np.isfinite(amps)):
+        return None
+    amps.setflags(write=False)
+    return amps
+
+
+def _profile_key(dist: AnyDisturbance) -> Any:
+    """Disturbances with equal keys differ at most in amplitude (and label)."""
+    if isinstance(dist, Disturbance):
+        fields = tuple(
+            (name, getattr(dist, name))
+            for name in dist.__dataclass_fields__
+            if name not in ("amplitude", "label")
+        )
+        return (type(dist), fields)
+    return id(dist)
 
 
 def _samples(dists: list[AnyDisturbance], t: Array) -> tuple[Array, Array]:
@@ -124,31 +195,31 @@ def _samples(dists: list[AnyDisturbance], t: Array) -> tuple[Array, Array]:
     (through CasADi, which also gives dw/dt) and scaled by each amplitude.
     """
     tsym = ca.SX.sym("t")
-    cache: dict[Any, tuple[Array, Array]] = {}
+    if isinstance(dists, _Scaled):
+        base = dists.profile
+        expr = ca.vertcat(type(base)(np.ones(1), **dict(_profile_key(base)[1]))(tsym))
+        out = ca.Function("w", [tsym], [expr, ca.jacobian(expr, tsym)]).map(t.size)(t[None, :])
+        amps = dists.amps[:, None, :]
+        return np.array(out[0]).T[None] * amps, np.array(out[1]).T[None] * amps
     W = np.empty((len(dists), t.size, dists[0].nw))
     D = np.empty_like(W)
+    groups: dict[Any, list[int]] = {}
     for k, dist in enumerate(dists):
         if isinstance(dist, RateSamples):  # exact in closed form, no CasADi graph per speed
             W[k], D[k] = dist(t), dist.rate_at(t)
             continue
-        if isinstance(dist, Disturbance):
-            fields = tuple(
-                (name, getattr(dist, name))
-                for name in dist.__dataclass_fields__
-                if name not in ("amplitude", "label")
-            )
-            key: Any = (type(dist), fields)
+        groups.setdefault(_profile_key(dist), []).append(k)
+    for key, idx in groups.items():
+        one = dists[idx[0]]
+        unit = type(one)(np.ones(1), **dict(key[1])) if isinstance(one, Disturbance) else one
+        expr = ca.vertcat(unit(tsym))
+        out = ca.Function("w", [tsym], [expr, ca.jacobian(expr, tsym)]).map(t.size)(t[None, :])
+        val, der = np.array(out[0]).T, np.array(out[1]).T  # (T, nw or 1)
+        if isinstance(one, Disturbance):
+            amps = np.array([cast(Disturbance, dists[k]).amplitude for k in idx])[:, None, :]
+            W[idx], D[idx] = val[None] * amps, der[None] * amps
         else:
-            key = id(dist)
-        if key not in cache:
-            base = type(dist)(np.ones(1), **dict(fields)) if isinstance(dist, Disturbance) else dist
-            expr = ca.vertcat(base(tsym))
-            fun = ca.Function("w", [tsym], [expr, ca.jacobian(expr, tsym)]).map(t.size)
-            out = fun(t[None, :])
-            cache[key] = (np.array(out[0]).T, np.array(out[1]).T)
-        val, der = cache[key]
-        amp = dist.amplitude if isinstance(dist, Disturbance) else 1.0
-        W[k], D[k] = val * amp, der * amp
+            W[idx], D[idx] = val[None], der[None]
     return W, D
 
 
@@ -175,6 +246,33 @@ def expm_many(A: Array, order: int = 16) -> Array:
     return E
 
 
+def _discretise(
+    schedule: Schedule, v: Array, h: float, compensate: bool, gains: tuple[Array, Array, Array]
+) -> tuple[Array, Array]:
+    """Phi (N, nz, nz) and Gam (N, nz, 4 nw) of the exact discretisation over one step h of
+    z' = Acl z + Bw w, z = [x; p] (plant (1), observer (2), law (3)), w cubic on the step."""
+    N = v.size
+    n, nw = schedule.model.n, schedule.model.nw
+    A, B, Bw = schedule.model.linearize_many(**{schedule.parameter: v})
+    K, Kw, L = gains
+    c = 1.0 if compensate else 0.0
+    Ku = K + c * Kw @ L  # u = Ku x + c Kw p
+    Acl = np.zeros((N, n + nw, n + nw))
+    Acl[:, :n, :n] = A + B @ Ku
+    Acl[:, :n, n:] = c * B @ Kw
+    Acl[:, n:, :n] = -L @ Bw @ L - L @ A - L @ B @ Ku
+    Acl[:, n:, n:] = -L @ Bw - c * L @ B @ Kw
+    nz, k = n + nw, 4
+    # augmented generator: z' = Acl z + Bw d0, d0' = d1, d1' = d2, d2' = d3 (Taylor coefficients)
+    Mg = np.zeros((N, nz + k * nw, nz + k * nw))
+    Mg[:, :nz, :nz] = Acl
+    Mg[:, :n, nz : nz + nw] = Bw
+    for j in range(k - 1):
+        Mg[:, nz + j * nw : nz + (j + 1) * nw, nz + (j + 1) * nw : nz + (j + 2) * nw] = np.eye(nw)
+    E = expm_many(Mg * h)
+    return E[:, :nz, :nz], E[:, :nz, nz:]  # Gam maps (d0, d1, d2, d3) to z(h)
+
+
 def _exact(
     schedule: Schedule,
     v: Array,
@@ -184,43 +282,210 @@ def _exact(
     D: Array,
     t: Array,
     compensate: bool,
-) -> Array:
-    """Exact discretisation of z' = Acl z + Bcl w with w cubic between samples: z (N, T, n+nw)."""
-    N = v.size
-    n, nw = schedule.model.n, schedule.model.nw
-    A, B, Bw = schedule.model.linearize_many(**{schedule.parameter: v})
-    K, Kw, L = schedule.gains_at(v)
-    c = 1.0 if compensate else 0.0
-    Ku = K + c * Kw @ L  # u = Ku x + c Kw p
-    Acl = np.zeros((N, n + nw, n + nw))
-    Acl[:, :n, :n] = A + B @ Ku
-    Acl[:, :n, n:] = c * B @ Kw
-    Acl[:, n:, :n] = -L @ Bw @ L - L @ A - L @ B @ Ku
-    Acl[:, n:, n:] = -L @ Bw - c * L @ B @ Kw
+    gains: tuple[Array, Array, Array],
+    *,
+    signals: bool = True,
+    norms: bool = False,
+) -> ScanOutputs:
+    """Exact discretisation of z' = Acl z + Bcl w with w cubic between samples, then the time
+    loop (:func:`qfi_opt.scan.scan`: compiled when a C compiler is there)."""
     h = float(t[1] - t[0])
-    nz, k = n + nw, 4
-    # augmented generator: z' = Acl z + Bw d0, d0' = d1, d1' = d2, d2' = d3 (Taylor coefficients)
-    Mg = np.zeros((N, nz + k * nw, nz + k * nw))
-    Mg[:, :nz, :nz] = Acl
-    Mg[:, :n, nz : nz + nw] = Bw
-    for j in range(k - 1):
-        Mg[:, nz + j * nw : nz + (j + 1) * nw, nz + (j + 1) * nw : nz + (j + 2) * nw] = np.eye(nw)
-    E = expm_many(Mg * h)
-    Phi, Gam = E[:, :nz, :nz], E[:, :nz, nz:]  # Gam maps (d0, d1, d2, d3) to z(h)
-    # cubic Hermite on each step from w and dw/dt at its ends: Taylor coefficients at its start
-    w0, w1, m0, m1 = W[:, :-1], W[:, 1:], D[:, :-1], D[:, 1:]
-    c2 = (3.0 * (w1 - w0) / h - 2.0 * m0 - m1) / h
-    c3 = (2.0 * (w0 - w1) / h + m0 + m1) / h**2
-    d = np.concatenate([w0, m0, 2.0 * c2, 6.0 * c3], axis=2)  # (N, T-1, 4 nw)
-    U = d @ Gam.transpose(0, 2, 1)  # (N, T-1, nz)
-    Z = np.empty((N, t.size, nz))
-    Z[:, 0, :n] = x0
-    Z[:, 0, n:] = wh0 - (L @ x0[:, :, None])[:, :, 0]  # p(0) = w_hat(0) - L x(0)
-    z = Z[:, 0]
-    for i in range(t.size - 1):
-        z = sum(Phi[:, :, j] * z[:, j, None] for j in range(nz)) + U[:, i]
-        Z[:, i + 1] = z
-    return Z
+    Phi, Gam = _discretise(schedule, v, h, compensate, gains)
+    K, Kw, L = gains
+    n = schedule.model.n
+    z0 = np.empty((v.size, n + schedule.model.nw))
+    z0[:, :n] = x0
+    z0[:, n:] = wh0 - (L @ x0[:, :, None])[:, :, 0]  # p(0) = w_hat(0) - L x(0)
+    return scan(Phi, Gam, L, K, Kw, W, D, z0, h, compensate, signals=signals, norms=norms)
+
+
+def _checked_inputs(
+    schedule: Schedule,
+    v: ArrayLike,
+    x0: ArrayLike,
+    w_hat0: ArrayLike | None,
+    method: str,
+    keep: str,
+) -> tuple[Array, Array, Array, str]:
+    """v, x0 (N, n), w_hat0 (N, nw) and the method, checked before any work (InputError)."""
+    if not isinstance(schedule, Schedule):
+        raise InputError(f"simulate_batch needs a Schedule; got {type(schedule).__name__}")
+    if keep not in ("all", "peaks"):
+        raise InputError(f"keep must be 'all' or 'peaks'; got {keep!r}")
+    if method not in ("auto", "exact", "integrator"):
+        raise InputError(f"method must be 'auto', 'exact' or 'integrator'; got {method!r}")
+    vv = np.atleast_1d(np.asarray(v, dtype=np.float64))
+    if vv.ndim != 1 or vv.size == 0:
+        raise InputError(f"v must be a 1-D array of speeds; got shape {vv.shape}")
+    n, nw = schedule.model.n, schedule.model.nw
+    X0 = np.asarray(x0, dtype=np.float64)
+    X0 = np.broadcast_to(as_matrix(X0, "x0", (n, 1))[:, 0], (vv.size, n)) if X0.ndim <= 1 else X0
+    if X0.shape != (vv.size, n) or not np.all(np.isfinite(X0)):
+        raise InputError(f"x0 must be finite of shape ({n},) or ({vv.size}, {n}); got {X0.shape}")
+    WH0 = (
+        np.zeros((vv.size, nw))
+        if w_hat0 is None
+        else np.broadcast_to(np.asarray(w_hat0, dtype=np.float64), (vv.size, nw))
+    )
+    linear = schedule.model.is_linear if method != "integrator" else False
+    if method == "auto":
+        method = "exact" if linear else "integrator"
+    if method == "exact" and not linear:
+        raise InputError(
+            "method='exact' needs a model whose f is linear in x, u, w; use method='integrator'"
+        )
+    return vv, X0, WH0, method
+
+
+def _integrated(
+    schedule: Schedule, v: Array, X0: Array, WH0: Array, dists: list[AnyDisturbance], t: Array,
+    compensate: bool,
+) -> BatchTrajectory:  # fmt: skip
+    """The CasADi integrator of :func:`qfi_opt.simulate` at every speed, stacked."""
+    runs = [
+        simulate(
+            schedule.design_at(float(vk)),
+            x0=X0[k],
+            w=dists[k],
+            t_final=float(t[-1]),
+            dt=float(t[1] - t[0]),
+            w_hat0=WH0[k],
+            compensate=compensate,
+        )
+        for k, vk in enumerate(v)
+    ]
+    stack = {
+        name: np.stack([getattr(r, name) for r in runs]) for name in ("x", "w", "w_hat", "e", "u")
+    }
+    return BatchTrajectory(
+        t, v, compensate=compensate, method="integrator", disturbances=tuple(dists), **stack
+    )
+
+
+def _check_fits(schedule: Schedule, N: int, T: int, method: str) -> None:
+    """keep="all": refuse (InputError with the memory needed) what does not fit."""
+    model = schedule.model
+    c_loop = backend(model.n, model.nw, model.m) == "c"
+    key = "exact-c" if method == "exact" and c_loop else method
+    check_fits(N, T, model.n, model.nw, model.m, key)
+
+
+def _grid_index(schedule: Schedule, v: Array) -> NDArray[np.int64]:
+    """For each speed the index of the grid point it is on (-1 when between grid points)."""
+    grid = schedule.grid
+    i = np.clip(np.searchsorted(grid, v), 0, grid.size - 1)
+    j = np.clip(i - 1, 0, grid.size - 1)
+    tol = 1e-12 * np.maximum(np.abs(grid[i]), 1.0)
+    k = np.where(np.abs(grid[i] - v) <= tol, i, np.where(np.abs(grid[j] - v) <= tol, j, -1))
+    return k.astype(np.int64)
+
+
+def _is_list(w: Any) -> bool:
+    library = Disturbance | Samples | RateSamples | Function_
+    return isinstance(w, list | tuple) and bool(w) and all(isinstance(d, library) for d in w)
+
+
+class _Checker:
+    """The envelope check of one run against its grid point's certificate (cached per point)."""
+
+    def __init__(self, schedule: Schedule, alpha: float | None):
+        self.schedule, self.alpha = schedule, alpha
+        self.certs: dict[tuple[int, float], Any] = {}
+
+    def ratios(self, tr: BatchTrajectory, j: int, k: int) -> tuple[float, float, float]:
+        a = self.alpha
+        if a is None:
+            a = getattr(tr.disturbances[j], "alpha", None)
+        if a is None or k < 0:
+            return math.nan, math.nan, math.nan
+        key = (k, float(a))
+        if key not in self.certs:
+            self.certs[key] = self.schedule.certificate_at(k, float(a))
+        chk = tr.at(j, self.schedule).check(self.certs[key])
+        return chk.error_ratio, chk.state_envelope_ratio, chk.state_ratio
+
+
+def _peaks(
+    schedule: Schedule,
+    v: Array,
+    X0: Array,
+    WH0: Array,
+    w: Any,
+    t: Array,
+    compensate: bool,
+    method: str,
+    gains: tuple[Array, Array, Array],
+    alpha: float | None,
+) -> BatchPeaks:
+    """keep="peaks": chunk by chunk of speeds, max_t ||x||, max_t ||e|| and envelope ratios."""
+    model = schedule.model
+    N = v.size
+    if _is_list(w) and len(w) != N:
+        raise InputError(f"{len(w)} disturbances given for {N} speeds; give one per speed")
+    size = chunk_speeds(t.size, model.n, model.nw, model.m)
+    grid_k = _grid_index(schedule, v)
+    check = _Checker(schedule, alpha if alpha is not None else schedule.alpha)
+    cols = np.full((6, N), math.nan)  # peak_x, peak_e, three ratios, alpha of w
+    for a in range(0, N, size):
+        sl = slice(a, min(N, a + size))
+        dists = _per_speed(w[sl] if _is_list(w) else w, schedule, v[sl])
+        g = (gains[0][sl], gains[1][sl], gains[2][sl])
+        if method == "exact":
+            W, D = _samples(dists, t)
+            out = _exact(schedule, v[sl], X0[sl], WH0[sl], W, D, t, compensate, g, norms=True)
+            assert out.x is not None and out.w_hat is not None and out.e is not None
+            assert out.u is not None and out.x_norm is not None and out.e_norm is not None
+            tr = BatchTrajectory(
+                t, v[sl], out.x, W, out.w_hat, out.e, out.u, compensate, method, tuple(dists)
+            )
+            xn, en = out.x_norm, out.e_norm
+        else:
+            tr = _integrated(schedule, v[sl], X0[sl], WH0[sl], dists, t, compensate)
+            xn, en = np.linalg.norm(tr.x, axis=2), np.linalg.norm(tr.e, axis=2)
+        cols[0, sl], cols[1, sl] = xn.max(axis=1), en.max(axis=1)
+        alphas = (getattr(d, "alpha", None) for d in dists)
+        cols[5, sl] = [math.nan if a_w is None else float(a_w) for a_w in alphas]
+        for j in np.flatnonzero(grid_k[sl] >= 0):
+            cols[2:5, a + j] = check.ratios(tr, int(j), int(grid_k[a + j]))
+    return BatchPeaks(
+        float(t[-1]), float(t[1] - t[0]), t.size, v, cols[0], cols[1], cols[2], cols[3], cols[4],
+        cols[5], check.alpha, compensate, method, size,
+        backend(model.n, model.nw, model.m) if method == "exact" else "integrator",
+    )  # fmt: skip
+
+
+@overload
+def simulate_batch(
+    schedule: Schedule,
+    *,
+    v: ArrayLike,
+    x0: ArrayLike,
+    w: Any,
+    t_final: float,
+    dt: float,
+    w_hat0: ArrayLike | None = ...,
+    compensate: bool = ...,
+    method: Literal["auto", "exact", "integrator"] = ...,
+    keep: Literal["all"] = ...,
+    alpha: float | None = ...,
+) -> BatchTrajectory: ...
+
+
+@overload
+def simulate_batch(
+    schedule: Schedule,
+    *,
+    v: ArrayLike,
+    x0: ArrayLike,
+    w: Any,
+    t_final: float,
+    dt: float,
+    w_hat0: ArrayLike | None = ...,
+    compensate: bool = ...,
+    method: Literal["auto", "exact", "integrator"] = ...,
+    keep: Literal["peaks"],
+    alpha: float | None = ...,
+) -> BatchPeaks: ...
 
 
 def simulate_batch(
@@ -234,7 +499,9 @@ def simulate_batch(
     w_hat0: ArrayLike | None = None,
     compensate: bool = True,
     method: Literal["auto", "exact", "integrator"] = "auto",
-) -> BatchTrajectory:
+    keep: Literal["all", "peaks"] = "all",
+    alpha: float | None = None,
+) -> BatchTrajectory | BatchPeaks:
     """Simulate the scheduled law at N constant speeds at once.
 
     Parameters
@@ -249,61 +516,35 @@ def simulate_batch(
     t_final, dt : float
         Output grid 0, dt, ..., t_final (t_final a whole number of steps).
     method : {"auto", "exact", "integrator"}
-        "exact": exact discretisation (linear models only), w cubic between samples;
+        "exact": exact discretisation (linear models only), w cubic between samples, the time
+        loop compiled (:mod:`qfi_opt.scan`; numpy without a C compiler);
         "integrator": the CasADi integrator of :func:`qfi_opt.simulate` at every speed;
         "auto": "exact" when the model's f is linear in x, u, w, else "integrator".
+    keep : {"all", "peaks"}
+        "all": every trajectory (a :class:`BatchTrajectory`; refused with an InputError stating
+        the memory it needs when that exceeds half the available memory); "peaks": per speed
+        max_t ||x(t)||, max_t ||e(t)|| and the envelope ratios of eq. (8) (a :class:`BatchPeaks`),
+        computed chunk by chunk of speeds so that memory stays bounded whatever N.
+    alpha : float, optional
+        keep="peaks": the alpha of the certificates the envelope ratios are taken against
+        (default: the schedule's alpha); speeds on the schedule's grid only.
     """
-    if not isinstance(schedule, Schedule):
-        raise InputError(f"simulate_batch needs a Schedule; got {type(schedule).__name__}")
-    vv = np.atleast_1d(np.asarray(v, dtype=np.float64))
-    if vv.ndim != 1 or vv.size == 0:
-        raise InputError(f"v must be a 1-D array of speeds; got shape {vv.shape}")
-    schedule.gains_at(vv)  # range check before any work
-    n, nw = schedule.model.n, schedule.model.nw
-    X0 = np.asarray(x0, dtype=np.float64)
-    X0 = np.broadcast_to(as_matrix(X0, "x0", (n, 1))[:, 0], (vv.size, n)) if X0.ndim <= 1 else X0
-    if X0.shape != (vv.size, n) or not np.all(np.isfinite(X0)):
-        raise InputError(f"x0 must be finite of shape ({n},) or ({vv.size}, {n}); got {X0.shape}")
-    WH0 = (
-        np.zeros((vv.size, nw))
-        if w_hat0 is None
-        else np.broadcast_to(np.asarray(w_hat0, dtype=np.float64), (vv.size, nw))
-    )
+    vv, X0, WH0, how = _checked_inputs(schedule, v, x0, w_hat0, method, keep)
     t = output_grid(t_final, dt, whole_steps=True)
+    if keep == "all":
+        _check_fits(schedule, vv.size, t.size, how)
+    gains = schedule.gains_at(vv)  # range check before any work
+    if keep == "peaks":
+        return _peaks(schedule, vv, X0, WH0, w, t, compensate, how, gains, alpha)
     dists = _per_speed(w, schedule, vv)
-    if method not in ("auto", "exact", "integrator"):
-        raise InputError(f"method must be 'auto', 'exact' or 'integrator'; got {method!r}")
-    if method == "auto":
-        method = "exact" if schedule.model.is_linear else "integrator"
-    if method == "exact":
-        if not schedule.model.is_linear:
-            raise InputError(
-                "method='exact' needs a model whose f is linear in x, u, w; use method='integrator'"
-            )
-        W, D = _samples(dists, t)
-        Z = _exact(schedule, vv, X0, WH0, W, D, t, compensate)
-        K, Kw, L = schedule.gains_at(vv)
-        x, p = Z[:, :, :n], Z[:, :, n:]
-        w_hat = p + x @ L.transpose(0, 2, 1)
-        u = x @ K.transpose(0, 2, 1) + (w_hat @ Kw.transpose(0, 2, 1) if compensate else 0.0)
-        return BatchTrajectory(t, vv, x, W, w_hat, w_hat - W, u, compensate, "exact", tuple(dists))
-    runs = [
-        simulate(
-            schedule.design_at(float(vk)),
-            x0=X0[k],
-            w=dists[k],
-            t_final=float(t[-1]),
-            dt=float(t[1] - t[0]),
-            w_hat0=WH0[k],
-            compensate=compensate,
-        )
-        for k, vk in enumerate(vv)
-    ]
-    stack = {
-        name: np.stack([getattr(r, name) for r in runs]) for name in ("x", "w", "w_hat", "e", "u")
-    }
+    if how == "integrator":
+        return _integrated(schedule, vv, X0, WH0, dists, t, compensate)
+    W, D = _samples(dists, t)
+    out = _exact(schedule, vv, X0, WH0, W, D, t, compensate, gains)
+    assert out.x is not None and out.w_hat is not None and out.e is not None
+    assert out.u is not None
     return BatchTrajectory(
-        t, vv, compensate=compensate, method="integrator", disturbances=tuple(dists), **stack
+        t, vv, out.x, W, out.w_hat, out.e, out.u, compensate, "exact", tuple(dists)
     )
 
 
