@@ -78,6 +78,7 @@ import numpy as np
 import scipy.integrate
 
 import qfi_opt
+from qfi_opt import scan as scan_mod
 from qfi_opt.disturbances import parse_disturbance
 
 sweep_mod: Any = importlib.import_module("qfi_opt.sweep")
@@ -428,6 +429,203 @@ def child(N: int) -> int:
     return 0
 
 
+# --- the bare numpy recursion (the issue's second peer) and the options for the time loop ------
+
+
+def discretised(s: Any, v: np.ndarray) -> dict[str, Any]:
+    """Everything the time loop needs, precomputed (not timed): Phi, Gam, the Hermite terms
+    U = Gam d (for the recursion), w, dw/dt, the gains and z0, exactly as simulate_batch has them."""
+    t = time_grid()
+    h = float(t[1] - t[0])
+    gains = s.gains_at(v)
+    K, Kw, L = gains
+    W, D = sweep_mod._samples(sweep_mod._per_speed(SPEC, s, v), t)
+    Phi, Gam = sweep_mod._discretise(s, v, h, True, gains)
+    n = s.model.n
+    z0 = np.zeros((v.size, Phi.shape[1]))
+    z0[:, :n] = X0
+    z0[:, n:] = -np.einsum("nij,j->ni", L, X0)
+    U = scan_mod.hermite(W, D, h) @ Gam.transpose(0, 2, 1)
+    return {
+        "Phi": Phi,
+        "Gam": Gam,
+        "U": U,
+        "W": W,
+        "D": D,
+        "z0": z0,
+        "K": K,
+        "Kw": Kw,
+        "L": L,
+        "h": h,
+    }
+
+
+def numpy_recursion(p: dict[str, Any]) -> np.ndarray:
+    """z_{i+1} = Phi z_i + U_i for all speeds at once, one numpy step per sample: Z (N, T, nz)."""
+    Phi, U = p["Phi"], p["U"]
+    N, nz = Phi.shape[0], Phi.shape[1]
+    Z = np.empty((N, U.shape[1] + 1, nz))
+    z = Z[:, 0] = p["z0"]
+    for i in range(U.shape[1]):
+        z = sum(Phi[:, :, j] * z[:, j, None] for j in range(nz)) + U[:, i]
+        Z[:, i + 1] = z
+    return Z
+
+
+def c_scan(p: dict[str, Any], norms: bool = False) -> Any:
+    return scan_mod.scan(
+        p["Phi"], p["Gam"], p["L"], p["K"], p["Kw"], p["W"], p["D"], p["z0"], p["h"], True,
+        signals=not norms, norms=norms,
+    )  # fmt: skip
+
+
+def casadi_mapaccum(p: dict[str, Any], codegen: bool) -> tuple[Any, float]:
+    """z_{i+1} = Phi z_i + U_i as CasADi's mapaccum over time, mapped over the speeds (MX), as
+    CasADi's virtual machine or generated C compiled with cc -O3; returns (call, build seconds)."""
+    import subprocess
+    import tempfile
+
+    import casadi as ca
+
+    N, Tm1, nz = p["U"].shape
+    z, u, P = ca.SX.sym("z", nz), ca.SX.sym("u", nz), ca.SX.sym("P", nz, nz)
+    acc = ca.Function("step", [z, u, P], [ca.mtimes(P, z) + u]).mapaccum("acc", Tm1)
+    zz, UU, PP = ca.MX.sym("z", nz), ca.MX.sym("U", nz, Tm1), ca.MX.sym("P", nz, nz)
+    one = ca.Function("one", [zz, UU, PP], [acc(zz, UU, ca.repmat(PP, 1, Tm1))])
+    f = one.map(N)
+    t0 = time.perf_counter()
+    if codegen:
+        folder = tempfile.mkdtemp()
+        cg = ca.CodeGenerator("scanf.c")
+        cg.add(f)
+        cg.generate(folder + "/")
+        lib = folder + "/scanf.so"
+        subprocess.run(
+            ["cc", "-O3", "-shared", "-fPIC", "-o", lib, folder + "/scanf.c"], check=True
+        )
+        f = ca.external(f.name(), lib)
+    build = time.perf_counter() - t0
+    Pin = np.hstack(list(p["Phi"]))
+    Uin = p["U"].transpose(2, 0, 1).reshape(nz, N * Tm1)
+    z0 = p["z0"].T
+
+    def call() -> np.ndarray:
+        return np.array(f(z0, Uin, Pin))
+
+    return call, build
+
+
+def fft_convolution(p: dict[str, Any]) -> np.ndarray:
+    """The closed form z_k = Phi^k z0 + sum_j Phi^(k-1-j) U_j in the modal coordinates of each
+    Phi (eigendecomposition), the sums as FFT convolutions (scipy.signal.fftconvolve)."""
+    import scipy.signal
+
+    Phi, U, z0 = p["Phi"], p["U"], p["z0"]
+    lam, V = np.linalg.eig(Phi)  # (N, nz), (N, nz, nz)
+    Vi = np.linalg.inv(V)
+    T = U.shape[1] + 1
+    powers = lam[:, :, None] ** np.arange(T)  # (N, nz, T)
+    y0 = np.einsum("nij,nj->ni", Vi, z0)
+    Uy = np.einsum("nij,ntj->nit", Vi, U)  # (N, nz, T-1)
+    conv = scipy.signal.fftconvolve(Uy, powers[:, :, : T - 1], axes=2)[:, :, : T - 1]
+    Y = powers * y0[:, :, None]
+    Y[:, :, 1:] += conv
+    return np.einsum("nij,njt->nti", V, Y).real
+
+
+def print_scan_options(s: Any, v: np.ndarray, rounds: int) -> None:
+    p = discretised(s, v)
+    ref = numpy_recursion(p)
+    n = s.model.n
+    print()
+    print(
+        f"The time loop alone at N = {v.size} (discretisation precomputed, not timed), median of "
+        f"{rounds} alternating rounds; error = max |x - x_recursion| / max |x_recursion|:"
+    )
+    mx_vm, _ = casadi_mapaccum(p, codegen=False)
+    mx_cg, build = casadi_mapaccum(p, codegen=True)
+    fns = {
+        "numpy recursion (one numpy step per sample)": lambda: numpy_recursion(p),
+        "qfi_opt.scan, C (outputs x, w_hat, e, u)": lambda: c_scan(p),
+        "qfi_opt.scan, C (norms only, keep='peaks')": lambda: c_scan(p, norms=True),
+        "CasADi mapaccum + map, virtual machine": mx_vm,
+        f"CasADi mapaccum + map, generated C (-O3; build {build:.1f} s)": mx_cg,
+        "closed form: modal FFT convolution": lambda: fft_convolution(p),
+    }
+    times = interleaved(fns, rounds)
+    base = statistics.median(times["numpy recursion (one numpy step per sample)"])
+    print(f"{'':<64} {'median ms':>10} {'/ numpy':>8} {'error':>9}")
+    for name, fn in fns.items():
+        out = fn()
+        if isinstance(out, np.ndarray) and out.ndim == 2:  # CasADi: (nz, N (T-1))
+            N, Tm1, nz = p["U"].shape
+            out = out.reshape(nz, N, Tm1).transpose(1, 2, 0)[:, :, :n]
+            err = rel_err(out, ref[:, 1:, :n])
+        elif isinstance(out, np.ndarray):
+            err = rel_err(out[:, :, :n], ref[:, :, :n])
+        elif out.x is not None:
+            err = rel_err(out.x, ref[:, :, :n])
+        else:
+            err = float(
+                np.abs(out.x_norm - np.linalg.norm(ref[:, :, :n], axis=2)).max()
+                / np.abs(ref[:, :, :n]).max()
+            )
+        med = statistics.median(times[name])
+        print(f"{name:<64} {1e3 * med:10.1f} {med / base:8.3f} {err:9.1e}")
+
+
+def child_peaks(N: int) -> int:
+    """simulate_batch(..., keep="peaks") at N speeds in this fresh process: a JSON line with the
+    time, VmHWM (peak RSS since the process started, not reset) and ru_maxrss."""
+    s = make_schedule()
+    v = speeds(N)
+    before = proc_status_mib("VmRSS")["VmRSS"]
+    t0 = time.perf_counter()
+    pk = qfi_opt.simulate_batch(s, v=v, x0=X0, w=SPEC, t_final=T_FINAL, dt=DT, keep="peaks")
+    seconds = time.perf_counter() - t0
+    print(
+        json.dumps(
+            {
+                "N": N,
+                "seconds": seconds,
+                "rss_before_MiB": before,
+                "peak_MiB": proc_status_mib("VmHWM")["VmHWM"],
+                "ru_maxrss_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                "chunk": pk.chunk,
+                "backend": pk.backend,
+                "max_peak_x": float(pk.peak_x.max()),
+                "max_peak_e": float(pk.peak_e.max()),
+                "ratios_at": int(np.isfinite(pk.error_ratio).sum()),
+                "max_error_ratio": float(np.nanmax(pk.error_ratio)),
+            }
+        )
+    )
+    return 0
+
+
+def print_peaks_memory(N: int) -> None:
+    import subprocess
+
+    cmd = [sys.executable, os.path.abspath(__file__), "--child-peaks", str(N)]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=MEM_TIMEOUT, check=False)
+    print()
+    if out.returncode != 0:
+        print(f"keep='peaks' at N = {N}: subprocess failed: {out.stderr.strip()[-400:]}")
+        return
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    verdict = "met" if r["peak_MiB"] <= 1.5 * 1024 else "MISSED"
+    print(
+        f"keep='peaks' at N = {N} speeds x {time_grid().size} samples (fresh subprocess, "
+        f"{r['backend']}, {r['chunk']} speeds a chunk): {r['seconds']:.1f} s, peak RSS "
+        f"(VmHWM since start) {r['peak_MiB']:.0f} MiB, ru_maxrss {r['ru_maxrss_MiB']:.0f} MiB, "
+        f"before the call {r['rss_before_MiB']:.0f} MiB; target <= 1536 MiB: {verdict}"
+    )
+    print(
+        f"  max peak ||x|| {r['max_peak_x']:.3e}, max peak ||e|| {r['max_peak_e']:.3e}; envelope "
+        f"ratios at the {r['ratios_at']} speeds on the grid, largest {r['max_error_ratio']:.3g}"
+    )
+
+
 # --- main ---------------------------------------------------------------------------------------
 
 
@@ -497,9 +695,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small N, fewer repeats (< 30 s)")
     ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child-peaks", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child is not None:
         return child(args.child)
+    if args.child_peaks is not None:
+        return child_peaks(args.child_peaks)
     quick: bool = args.quick
     n_main = 100 if quick else 1000
     rounds = 3 if quick else 5
@@ -507,6 +708,7 @@ def main(argv: list[str] | None = None) -> int:
     n_scale = (100, 200, 400) if quick else (250, 500, 1000, 2000, 4000)
     rep_scale = 1 if quick else 3
     n_mem = (1000, 10_000) if quick else (10_000, 100_000)
+    n_peaks = 20_000 if quick else 200_000
     stage_runs = 3 if quick else 5
 
     t_start = time.perf_counter()
@@ -525,20 +727,29 @@ def main(argv: list[str] | None = None) -> int:
     v = speeds(n_main)
     W = w_samples(s, v, t)
     peer = Peer()
+    pre = discretised(s, v)
+    labels = {
+        "qfi": "qfi_opt.simulate_batch (exact, everything)",
+        "peer": "python-control loop (ss + forced_response)",
+        "rec": "numpy recursion (discretisation precomputed)",
+    }
     times = interleaved(
-        {"qfi": lambda: run_qfi(s, v), "peer": lambda: peer(s, v, W, t)},
+        {
+            "qfi": lambda: run_qfi(s, v),
+            "peer": lambda: peer(s, v, W, t),
+            "rec": lambda: numpy_recursion(pre),
+        },
         rounds,
     )
     n_peer_calls = rounds + 1
     med = {k: statistics.median(x) for k, x in times.items()}
-    ratio = med["peer"] / med["qfi"]
     print()
-    print(f"N = {n_main} speeds x {t.size} samples; {rounds} alternating rounds after one warm-up")
+    print(
+        f"N = {n_main} speeds x {t.size} samples; {rounds} alternating rounds after one warm-up; "
+        f"time loop: {scan_mod.backend(s.model.n, s.model.nw, s.model.m)}"
+    )
     print(f"{'':<48} {'median ms':>10} {'min ms':>9} {'max ms':>9} {'ms/speed':>9}")
-    for key, label in (
-        ("qfi", "qfi_opt.simulate_batch (exact)"),
-        ("peer", "python-control loop (ss + forced_response)"),
-    ):
+    for key, label in labels.items():
         x = times[key]
         print(
             f"{label:<48} {1e3 * med[key]:10.1f} {1e3 * min(x):9.1f} {1e3 * max(x):9.1f} "
@@ -550,11 +761,16 @@ def main(argv: list[str] | None = None) -> int:
         f"  peer, mean per speed: control.ss {1e3 * per_speed_ss:.3f} ms, forced_response "
         f"{1e3 * per_speed_fr:.3f} ms"
     )
-    verdict = "met" if ratio >= 20 else "MISSED"
+    r_peer = med["qfi"] / med["peer"]
+    r_rec = med["qfi"] / med["rec"]
+    per_round = statistics.median(q / p for q, p in zip(times["qfi"], times["peer"], strict=True))
     print(
-        f"speed-up peer / qfi_opt = {ratio:.1f}x (median of per-round ratios "
-        f"{statistics.median(p / q for p, q in zip(times['peer'], times['qfi'], strict=True)):.1f}x;"
-        f" target >= 20x: {verdict})"
+        f"qfi_opt / python-control loop = {r_peer:.4f} (median of per-round ratios "
+        f"{per_round:.4f}; target <= 0.01: {'met' if r_peer <= 0.01 else 'MISSED'})"
+    )
+    print(
+        f"qfi_opt / numpy recursion = {r_rec:.3f} (target <= 1: "
+        f"{'met' if r_rec <= 1.0 else 'MISSED'})"
     )
     tr = run_qfi(s, v)
     pc = peer(s, v, W, t)
@@ -568,6 +784,7 @@ def main(argv: list[str] | None = None) -> int:
         f"max |e| {np.abs(tr.e).max():.2e}"
     )
 
+    print_scan_options(s, v, rounds)
     print_stages(s, v, stage_runs)
     print_profile(s, v, 14)
     accuracy(s, acc_speeds, t)
@@ -627,6 +844,7 @@ def main(argv: list[str] | None = None) -> int:
         if not res["peak_reset"]:
             print("  (VmHWM could not be reset: 'peak' is the process's peak since its start)")
 
+    print_peaks_memory(n_peaks)
     print()
     print(f"total run time {time.perf_counter() - t_start:.1f} s")
     return 0
