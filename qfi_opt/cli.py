@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -602,6 +603,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         check_file_target(args.mat, force=args.force)
     speeds = _parse_speeds(args.speeds)
     model = load_model(args.model, **_parse_set(args.set))
+    if args.simulate is not None:
+        _check_simulate(model, args, speeds)
     progress = _Progress(sys.stderr.isatty() or speeds.size >= 200)
     s = schedule(
         model,
@@ -646,6 +649,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         )
         plot_gains(s, tmp / "gains.png")
         plot_bounds(s, tmp / "bounds.png")
+        sim_note = "" if args.simulate is None else _write_peaks(s, args, tmp)
         if args.mat is not None:
             mat = tmp / Path(args.mat).name if mat_inside else args.mat
             schedule_to_mat(s, mat, sign=args.sign, force=args.force)
@@ -657,8 +661,43 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     )
     print(f"{model.name}: {speeds.size} speeds, {verdict}")
     mat_note = "" if args.mat is None else f", {args.mat} (gains for MATLAB, K in {args.sign} sign)"
-    print(f"wrote {args.out}/sweep.csv, sweep.json, gains.png, bounds.png{mat_note}")
+    peaks_file = "" if args.simulate is None else ", peaks.csv"
+    print(f"wrote {args.out}/sweep.csv, sweep.json, gains.png, bounds.png{peaks_file}{mat_note}")
+    if sim_note:
+        print(sim_note)
     return 0 if s.certified else 1
+
+
+def _check_simulate(model: Any, args: argparse.Namespace, speeds: np.ndarray) -> None:
+    """--simulate: the spec and the time grid checked before the sweep starts."""
+    from .disturbances import parse_disturbance
+    from .simulate import output_grid
+
+    output_grid(args.t_final, args.dt, whole_steps=True)
+    parse_disturbance(args.simulate, model.linearize(**{args.parameter: float(speeds[0])}))
+
+
+def _write_peaks(s: Any, args: argparse.Namespace, tmp: Path) -> str:
+    """--simulate: keep="peaks" at every grid speed into peaks.csv; the summary line."""
+    import csv
+
+    from .sweep import simulate_batch
+
+    pk = simulate_batch(
+        s, v=s.grid, x0=np.zeros(s.model.n), w=args.simulate, t_final=args.t_final,
+        dt=args.dt, keep="peaks", alpha=args.alpha,
+    )  # fmt: skip
+    cols = pk.as_columns()
+    with open(tmp / "peaks.csv", "w", encoding="utf-8", newline="") as fh:
+        out = csv.writer(fh, lineterminator="\n")
+        out.writerow(list(cols))
+        out.writerows([[f"{x:.17g}" for x in row] for row in zip(*cols.values(), strict=True)])
+    worst = float(np.nanmax(pk.error_ratio)) if np.isfinite(pk.error_ratio).any() else math.nan
+    return (
+        f"simulated ({args.simulate}, x0 = 0, {pk.samples} samples): max ||x|| "
+        f"{pk.peak_x.max():.4g}, max ||e|| {pk.peak_e.max():.4g}, worst ||e|| / envelope "
+        f"{worst:.3g}"
+    )
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
@@ -808,6 +847,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="also write v, K, Kw, L and the certified figures as a MATLAB .mat file (replaced "
         "only with --force; K in --sign's convention)",
     )
+    p.add_argument(
+        "--simulate",
+        metavar="SPEC",
+        help="also simulate every grid speed under this disturbance (the forms of `simulate "
+        "--disturbance`, e.g. crosswind:vw=10,gust=2,t0=1) and write peaks.csv: per speed "
+        "max ||x||, max ||e|| and the envelope ratios (bounded memory at any grid size)",
+    )
+    p.add_argument("--t-final", type=float, default=10.0, help="with --simulate: time [s] (10)")
+    p.add_argument("--dt", type=float, default=0.01, help="with --simulate: output interval (0.01)")
     _add_sign_arg(p)
     _add_design_args(p, single=False)
     _add_robust_args(p)

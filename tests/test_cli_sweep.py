@@ -219,3 +219,35 @@ def test_progress_bar_on_a_long_sweep(tmp_path, capsys):
     assert "qfi-opt: error" not in cap.err
     _, rows = _read_csv(out / "sweep.csv")
     assert len(rows) == 200
+
+
+def test_sweep_simulate_writes_the_peaks_of_every_grid_speed(tmp_path, capsys):
+    """--simulate: peaks.csv holds max_t ||x|| and max_t ||e|| of each grid speed's run from rest
+    (the maxima of simulate_batch's keep="all" trajectories) and the envelope ratios (<= 1 for a
+    certified schedule and a disturbance within alpha)."""
+    spec, out = "crosswind:vw=10,gust=2,t0=1", tmp_path / "sw"
+    rc = main(["sweep", "four_wheel_steering", "--speeds", SPEEDS, "--alpha", str(ALPHA),
+               "--out", str(out), "--simulate", spec, "--t-final", "5"])  # fmt: skip
+    assert rc == 0
+    assert "peaks.csv" in capsys.readouterr().out
+    with open(out / "peaks.csv", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    s = schedule(load_model("four_wheel_steering"), "v", GRID, alpha=ALPHA)
+    from qfi_opt import simulate_batch
+
+    tr = simulate_batch(s, v=GRID, x0=np.zeros(2), w=spec, t_final=5.0, dt=0.01)
+    np.testing.assert_array_equal([float(r["v"]) for r in rows], GRID)
+    got_x = np.array([float(r["peak_x"]) for r in rows])
+    got_e = np.array([float(r["peak_e"]) for r in rows])
+    np.testing.assert_allclose(got_x, np.linalg.norm(tr.x, axis=2).max(axis=1), rtol=1e-12)
+    np.testing.assert_allclose(got_e, np.linalg.norm(tr.e, axis=2).max(axis=1), rtol=1e-12)
+    ratios = np.array([float(r["error_ratio"]) for r in rows])
+    assert np.all((ratios > 0) & (ratios <= 1.0))
+
+
+def test_sweep_simulate_bad_spec_fails_before_the_sweep(tmp_path, capsys):
+    out = tmp_path / "sw"
+    rc = main(["sweep", "four_wheel_steering", "--speeds", SPEEDS, "--out", str(out),
+               "--simulate", "crosswind:speed=3"])  # fmt: skip
+    assert rc == USAGE and not out.exists()
+    assert "does not take speed" in capsys.readouterr().err
