@@ -14,7 +14,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, Literal, cast, overload
 
@@ -46,6 +46,7 @@ __all__ = [
     "ScheduledTrajectory",
     "SpeedProfile",
     "simulate_batch",
+    "simulate_chunks",
     "simulate_scheduled",
 ]
 
@@ -405,6 +406,68 @@ class _Checker:
         return chk.error_ratio, chk.state_envelope_ratio, chk.state_ratio
 
 
+def _chunks(
+    schedule: Schedule,
+    v: Array,
+    X0: Array,
+    WH0: Array,
+    w: Any,
+    t: Array,
+    compensate: bool,
+    method: str,
+    gains: tuple[Array, Array, Array],
+) -> Iterator[tuple[slice, BatchTrajectory, Array, Array]]:
+    """The runs chunk by chunk of speeds (work arrays of about peaks.CHUNK_BYTES each): the
+    speeds' slice, their BatchTrajectory, ||x(t)|| and ||e(t)|| ((chunk, T) each)."""
+    model = schedule.model
+    N = v.size
+    if _is_list(w) and len(w) != N:
+        raise InputError(f"{len(w)} disturbances given for {N} speeds; give one per speed")
+    size = chunk_speeds(t.size, model.n, model.nw, model.m)
+    for a in range(0, N, size):
+        sl = slice(a, min(N, a + size))
+        dists = _per_speed(w[sl] if _is_list(w) else w, schedule, v[sl])
+        g = (gains[0][sl], gains[1][sl], gains[2][sl])
+        if method != "exact":
+            tr = _integrated(schedule, v[sl], X0[sl], WH0[sl], dists, t, compensate)
+            yield sl, tr, np.linalg.norm(tr.x, axis=2), np.linalg.norm(tr.e, axis=2)
+            continue
+        W, D = _samples(dists, t)
+        out = _exact(schedule, v[sl], X0[sl], WH0[sl], W, D, t, compensate, g, norms=True)
+        assert out.x is not None and out.w_hat is not None and out.e is not None
+        assert out.u is not None and out.x_norm is not None and out.e_norm is not None
+        tr = BatchTrajectory(
+            t, v[sl], out.x, W, out.w_hat, out.e, out.u, compensate, method, tuple(dists)
+        )
+        yield sl, tr, out.x_norm, out.e_norm
+
+
+def simulate_chunks(
+    schedule: Schedule,
+    *,
+    v: ArrayLike,
+    x0: ArrayLike,
+    w: Any,
+    t_final: float,
+    dt: float,
+    w_hat0: ArrayLike | None = None,
+    compensate: bool = True,
+    method: Literal["auto", "exact", "integrator"] = "auto",
+) -> Iterator[tuple[int, BatchTrajectory]]:
+    """:func:`simulate_batch` chunk by chunk of speeds: (index of the chunk's first speed, its
+    BatchTrajectory), each chunk's arrays about ``qfi_opt.peaks.CHUNK_BYTES``. Inputs are
+    checked (InputError) before the first chunk is simulated."""
+    vv, X0, WH0, how = _checked_inputs(schedule, v, x0, w_hat0, method, "all")
+    t = output_grid(t_final, dt, whole_steps=True)
+    gains = schedule.gains_at(vv)
+    if _is_list(w) and len(w) != vv.size:
+        raise InputError(f"{len(w)} disturbances given for {vv.size} speeds; give one per speed")
+    if not _is_list(w):
+        _per_speed(w, schedule, vv[:1])  # a bad disturbance fails here, not at the first chunk
+    chunks = _chunks(schedule, vv, X0, WH0, w, t, compensate, how, gains)
+    return ((sl.start, tr) for sl, tr, _, _ in chunks)
+
+
 def _peaks(
     schedule: Schedule,
     v: Array,
@@ -420,33 +483,16 @@ def _peaks(
     """keep="peaks": chunk by chunk of speeds, max_t ||x||, max_t ||e|| and envelope ratios."""
     model = schedule.model
     N = v.size
-    if _is_list(w) and len(w) != N:
-        raise InputError(f"{len(w)} disturbances given for {N} speeds; give one per speed")
-    size = chunk_speeds(t.size, model.n, model.nw, model.m)
     grid_k = _grid_index(schedule, v)
     check = _Checker(schedule, alpha if alpha is not None else schedule.alpha)
     cols = np.full((6, N), math.nan)  # peak_x, peak_e, three ratios, alpha of w
-    for a in range(0, N, size):
-        sl = slice(a, min(N, a + size))
-        dists = _per_speed(w[sl] if _is_list(w) else w, schedule, v[sl])
-        g = (gains[0][sl], gains[1][sl], gains[2][sl])
-        if method == "exact":
-            W, D = _samples(dists, t)
-            out = _exact(schedule, v[sl], X0[sl], WH0[sl], W, D, t, compensate, g, norms=True)
-            assert out.x is not None and out.w_hat is not None and out.e is not None
-            assert out.u is not None and out.x_norm is not None and out.e_norm is not None
-            tr = BatchTrajectory(
-                t, v[sl], out.x, W, out.w_hat, out.e, out.u, compensate, method, tuple(dists)
-            )
-            xn, en = out.x_norm, out.e_norm
-        else:
-            tr = _integrated(schedule, v[sl], X0[sl], WH0[sl], dists, t, compensate)
-            xn, en = np.linalg.norm(tr.x, axis=2), np.linalg.norm(tr.e, axis=2)
+    size = chunk_speeds(t.size, model.n, model.nw, model.m)
+    for sl, tr, xn, en in _chunks(schedule, v, X0, WH0, w, t, compensate, method, gains):
         cols[0, sl], cols[1, sl] = xn.max(axis=1), en.max(axis=1)
-        alphas = (getattr(d, "alpha", None) for d in dists)
+        alphas = (getattr(d, "alpha", None) for d in tr.disturbances)
         cols[5, sl] = [math.nan if a_w is None else float(a_w) for a_w in alphas]
         for j in np.flatnonzero(grid_k[sl] >= 0):
-            cols[2:5, a + j] = check.ratios(tr, int(j), int(grid_k[a + j]))
+            cols[2:5, sl.start + j] = check.ratios(tr, int(j), int(grid_k[sl.start + j]))
     return BatchPeaks(
         float(t[-1]), float(t[1] - t[0]), t.size, v, cols[0], cols[1], cols[2], cols[3], cols[4],
         cols[5], check.alpha, compensate, method, size,

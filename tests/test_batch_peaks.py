@@ -251,3 +251,21 @@ def test_without_a_compiler_the_numpy_loop_gives_the_same_results(sched, tmp_pat
         assert _rel(np.array(run["x"]), x) <= SAME_RTOL
         np.testing.assert_allclose(run["peak_e"], compiled["peak_e"], rtol=E_RTOL)
     assert not (tmp_path / "other").exists()  # nothing is built without a compiler
+
+
+def test_report_simulates_a_large_grid_chunk_by_chunk(tmp_path, monkeypatch):
+    """The report's simulated check of a grid above CHUNKED_SAMPLES (here forced: every grid
+    speed its own chunk) equals the one of the whole batch, figure runs included."""
+    import qfi_opt
+    from qfi_opt.report import run as run_mod
+
+    grid = np.linspace(5.0, 60.0, 3)
+    opts = {"alpha": 0.1, "t_final": 1.0}
+    whole = qfi_opt.report("four_wheel_steering", grid, out=tmp_path / "whole", **opts)
+    monkeypatch.setattr(run_mod, "CHUNKED_SAMPLES", 0)
+    monkeypatch.setattr(peaks_mod, "CHUNK_BYTES", 1)
+    chunked = qfi_opt.report("four_wheel_steering", grid, out=tmp_path / "chunked", **opts)
+    assert chunked.data["simulation"] == whole.data["simulation"]
+    assert chunked.verdict == whole.verdict and chunked.ok == whole.ok
+    for name in ("envelope.png", "responses.png"):
+        assert (tmp_path / "chunked" / "figures" / name).stat().st_size > 0

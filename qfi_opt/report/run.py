@@ -19,7 +19,7 @@ from ..errors import InputError, option
 from ..output import atomic_dir, check_target, jsonable
 from ..schedule import Schedule, schedule
 from ..simulate import Trajectory, output_grid
-from ..sweep import simulate_batch
+from ..sweep import simulate_batch, simulate_chunks
 from ..symbolic import SymbolicPlant, load_model
 from .check import envelopes, speed_check
 from .data import RunSettings, SpeedCheck, Verdict, certificate_data, validate_certificate
@@ -35,6 +35,9 @@ Array = NDArray[np.float64]
 #: The disturbance simulated by default: the paper's 10 m/s crosswind (sec. 5.2) as a 1-cosine
 #: gust of 2 s starting at t = 1 s (a finite alpha, and e(0) = 0).
 DEFAULT_DISTURBANCE = "crosswind:vw=10,gust=2,t0=1"
+#: Grids with more speeds x output samples than this are simulated chunk by chunk (bounded
+#: memory: only the runs the figures show are kept); smaller ones in one simulate_batch call.
+CHUNKED_SAMPLES = 5_000_000
 
 
 @dataclass(frozen=True, eq=False)
@@ -90,7 +93,7 @@ class _Runs:
 
     method: str
     disturbances: tuple[AnyDisturbance, ...]
-    runs: list[Trajectory]
+    runs: Mapping[int, Trajectory]  # every grid speed, or the three shown (chunked grids)
     checks: tuple[SpeedCheck, ...]
     three: list[int]
     pairs: list[tuple[Trajectory, Trajectory]]
@@ -168,19 +171,38 @@ def _with_presets(plant: SymbolicPlant, given: set[str]) -> tuple[SymbolicPlant,
 
 
 def _simulate(s: Schedule, inp: _Inputs) -> _Runs:
-    """The QFI law at every grid speed (checked against its certificate), and LQR at three."""
+    """The QFI law at every grid speed (checked against its certificate), and LQR at three.
+
+    Grids of more than CHUNKED_SAMPLES speed-samples are simulated chunk by chunk
+    (:func:`qfi_opt.sweep.simulate_chunks`): each run is checked as its chunk is done and only
+    the three shown in the figures are kept."""
     N = s.grid.size
     sim: dict[str, Any] = {"x0": inp.x0, "w": inp.w, "t_final": inp.t_final, "dt": inp.dt}
-    qfi = simulate_batch(s, v=s.grid, **sim)  # exact discretisation for a linear model
-    dists = qfi.disturbances
-    runs = [qfi.at(k, s) for k in range(N)]
     linear = inp.plant.is_linear
-    checks = tuple(speed_check(s, k, runs[k], inp.alpha, dists[k], linear) for k in range(N))
     three = sorted({0, (N - 1) // 2, N - 1})
+    samples = N * (round(inp.t_final / inp.dt) + 1)
+    if samples <= CHUNKED_SAMPLES:
+        qfi = simulate_batch(s, v=s.grid, **sim)  # exact discretisation for a linear model
+        chunks: Any = [(0, qfi)]
+    else:
+        chunks = simulate_chunks(s, v=s.grid, **sim)
+    dists: list[AnyDisturbance] = []
+    runs: dict[int, Trajectory] = {}
+    checks_: list[SpeedCheck] = []
+    method = "exact"
+    for a, batch in chunks:
+        method = batch.method
+        for j in range(batch.v.size):
+            run, k = batch.at(j, s), a + j
+            dists.append(batch.disturbances[j])
+            checks_.append(speed_check(s, k, run, inp.alpha, dists[k], linear))
+            if samples <= CHUNKED_SAMPLES or k in three:
+                runs[k] = run
+    checks = tuple(checks_)
     lqr = simulate_batch(s, v=s.grid[three], **sim, compensate=False)
     pairs = [(runs[k], lqr.at(j, s)) for j, k in enumerate(three)]
     worst = worst_case_runs(s, inp.alpha, inp.t_final, inp.dt)
-    return _Runs(qfi.method, dists, runs, checks, three, pairs, worst)
+    return _Runs(method, tuple(dists), runs, checks, three, pairs, worst)
 
 
 def _verdict(s: Schedule, r: _Runs, inp: _Inputs) -> Verdict:
