@@ -89,8 +89,10 @@ def _per_sample(n: int, nw: int, m: int, method: str) -> int:
 
 
 def keep_all_bytes(N: int, T: int, n: int, nw: int, m: int, method: str) -> int:
-    """Bytes keep="all" needs for N speeds and T samples (an estimate from above)."""
-    return 8 * N * T * _per_sample(n, nw, m, method)
+    """Bytes keep="all" needs for N speeds and T samples (an estimate from above): the samples,
+    and per speed the matrix exponential's temporaries (eight of the augmented generator)."""
+    aug = n + 5 * nw
+    return 8 * N * (T * _per_sample(n, nw, m, method) + 8 * aug * aug)
 
 
 def check_fits(N: int, T: int, n: int, nw: int, m: int, method: str) -> None:
