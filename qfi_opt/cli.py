@@ -237,6 +237,19 @@ def _add_range_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_simulate_args(p: argparse.ArgumentParser) -> None:
+    """--simulate, --t-final and --dt of ``sweep``."""
+    p.add_argument(
+        "--simulate",
+        metavar="SPEC",
+        help="also simulate every grid speed under this disturbance (the forms of `simulate "
+        "--disturbance`, e.g. crosswind:vw=10,gust=2,t0=1) and write peaks.csv: per speed "
+        "max ||x||, max ||e|| and the envelope ratios (bounded memory at any grid size)",
+    )
+    p.add_argument("--t-final", type=float, default=10.0, help="with --simulate: time [s] (10)")
+    p.add_argument("--dt", type=float, default=0.01, help="with --simulate: output interval (0.01)")
+
+
 def _add_out_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
@@ -847,15 +860,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="also write v, K, Kw, L and the certified figures as a MATLAB .mat file (replaced "
         "only with --force; K in --sign's convention)",
     )
-    p.add_argument(
-        "--simulate",
-        metavar="SPEC",
-        help="also simulate every grid speed under this disturbance (the forms of `simulate "
-        "--disturbance`, e.g. crosswind:vw=10,gust=2,t0=1) and write peaks.csv: per speed "
-        "max ||x||, max ||e|| and the envelope ratios (bounded memory at any grid size)",
-    )
-    p.add_argument("--t-final", type=float, default=10.0, help="with --simulate: time [s] (10)")
-    p.add_argument("--dt", type=float, default=0.01, help="with --simulate: output interval (0.01)")
+    _add_simulate_args(p)
     _add_sign_arg(p)
     _add_design_args(p, single=False)
     _add_robust_args(p)
