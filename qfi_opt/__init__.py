@@ -76,6 +76,7 @@ from .sweep import BatchTrajectory as BatchTrajectory
 from .sweep import ScheduledTrajectory as ScheduledTrajectory
 from .sweep import SpeedProfile as SpeedProfile
 from .sweep import simulate_batch as simulate_batch
+from .sweep import simulate_chunks as simulate_chunks
 from .sweep import simulate_scheduled as simulate_scheduled
 from .symbolic import SymbolicPlant as SymbolicPlant
 from .symbolic import builtin_models as builtin_models

@@ -269,3 +269,19 @@ def test_report_simulates_a_large_grid_chunk_by_chunk(tmp_path, monkeypatch):
     assert chunked.verdict == whole.verdict and chunked.ok == whole.ok
     for name in ("envelope.png", "responses.png"):
         assert (tmp_path / "chunked" / "figures" / name).stat().st_size > 0
+
+
+def test_chunks_are_the_batch_in_pieces(sched, monkeypatch):
+    from qfi_opt import simulate_chunks
+
+    v = np.array([5.0, 7.7, 30.0, 59.9, 60.0])
+    full = _run(sched, v)
+    monkeypatch.setattr(peaks_mod, "CHUNK_BYTES", 1)
+    args = {"v": v, "x0": X0, "w": SPEC, "t_final": T_FINAL, "dt": DT}
+    pieces = list(simulate_chunks(sched, **args))
+    assert [a for a, _ in pieces] == list(range(v.size))  # one speed a chunk
+    for name in ("x", "w", "w_hat", "e", "u"):
+        got = np.concatenate([getattr(tr, name) for _, tr in pieces])
+        np.testing.assert_array_equal(got, getattr(full, name))
+    with pytest.raises(InputError, match="does not take speed"):  # before the first chunk
+        simulate_chunks(sched, **{**args, "w": "crosswind:speed=3"})
