@@ -15,12 +15,17 @@ the disturbance ``crosswind:vw=10,gust=2,t0=1`` built at each speed's plant, t =
     method "exact" (everything: the disturbance per speed, its samples, the discretisation, the
     outputs x, w, w_hat, e, u);
 (b) the peer: the closed loops z' = Acl z + Bcl w, z = [x; p], assembled exactly as
-    ``qfi_opt.sweep._exact`` does (A, B, Bw from ``linearize_many``, K, Kw, L from
+    ``qfi_opt.sweep._discretise`` does (A, B, Bw from ``linearize_many``, K, Kw, L from
     ``schedule.gains_at``), then per speed ``control.ss(Acl, Bcl, I, 0)`` and
     ``control.forced_response(sys, T=t, U=w samples, X0=z0)``. The w samples are given to the peer
     precomputed (not timed), which favours the peer slightly.
 
-Both are called once untimed, then timed alternately; the medians are compared.
+(c) the bare numpy recursion z_{i+1} = Phi z_i + U_i over all speeds at once, with the batched
+    exact discretisation (Phi, the Hermite input terms U) precomputed and not timed.
+
+All are called once untimed, then timed alternately; the medians are compared (targets:
+(a) / (b) <= 0.01, (a) / (c) <= 1). Then the options for the time loop alone (numpy, the C scan
+of qfi_opt.scan, CasADi mapaccum as VM and as generated C, a modal FFT convolution).
 
 Accuracy, at a handful of speeds: against scipy's ``solve_ivp`` (DOP853, rtol 1e-12, atol 1e-14
 times each component's peak, integrated piecewise between the gust's kinks at t = 1 and 3 s,
@@ -118,7 +123,7 @@ def run_qfi(s: Any, v: np.ndarray, x0: np.ndarray = X0, method: str = "exact") -
 
 def closed_loops(s: Any, v: np.ndarray, x0: np.ndarray = X0) -> tuple[np.ndarray, ...]:
     """Acl (N, nz, nz), Bcl (N, nz, nw), z0 (N, nz) of z' = Acl z + Bcl w, z = [x; p], built as
-    qfi_opt.sweep._exact builds them (compensate=True, w_hat(0) = 0 so p(0) = -L x0)."""
+    qfi_opt.sweep._discretise builds them (compensate=True, w_hat(0) = 0 so p(0) = -L x0)."""
     model = s.model
     n, nw = model.n, model.nw
     N = v.size
@@ -333,11 +338,11 @@ def print_stages(s: Any, v: np.ndarray, runs: int) -> None:
     if have("_per_speed"):
         ps = st.top("_per_speed")
         accounted += ps
-        row("_per_speed (parse_disturbance per speed)", ps)
+        row("_per_speed (the disturbance at each speed)", ps)
         if have("Schedule.plant_at"):
             pa = st.inside("_per_speed", "Schedule.plant_at")
             row("Schedule.plant_at (model.linearize per speed)", pa, 1, c["Schedule.plant_at"])
-            row("parse_disturbance etc.", ps - pa, 1)
+            row("parse_disturbance, crosswind amplitudes etc.", ps - pa, 1)
     if have("_samples"):
         sa = st.top("_samples")
         accounted += sa
@@ -349,7 +354,7 @@ def print_stages(s: Any, v: np.ndarray, runs: int) -> None:
         if have("expm_many"):
             em = st.inside("_exact", "expm_many")
             row("expm_many (augmented generator, all speeds)", em, 1, c["expm_many"])
-            row("rest: Hermite coefficients, U, 1000-step loop", ex - em, 1)
+            row("rest: closed loop, Hermite map, the time loop (qfi_opt.scan)", ex - em, 1)
     if have("SymbolicPlant.is_linear"):
         il = st.top("SymbolicPlant.is_linear")
         accounted += il
