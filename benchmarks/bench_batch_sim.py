@@ -771,7 +771,8 @@ def main(argv: list[str] | None = None) -> int:
     per_round = statistics.median(q / p for q, p in zip(times["qfi"], times["peer"], strict=True))
     print(
         f"qfi_opt / python-control loop = {r_peer:.4f} (median of per-round ratios "
-        f"{per_round:.4f}; target <= 0.01: {'met' if r_peer <= 0.01 else 'MISSED'})"
+        f"{per_round:.4f}; target <= 0.01 at N = 1000: "
+        f"{('met' if r_peer <= 0.01 else 'MISSED') if n_main == 1000 else 'not this N'})"
     )
     print(
         f"qfi_opt / numpy recursion = {r_rec:.3f} (target <= 1: "
