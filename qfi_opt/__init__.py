@@ -44,6 +44,7 @@ from typing import TYPE_CHECKING, Any
 
 __all__ = [
     "AssumptionError",
+    "BatchPeaks",
     "BatchTrajectory",
     "BoxCertificate",
     "Certificate",
@@ -85,6 +86,7 @@ __all__ = [
     "schedule",
     "simulate",
     "simulate_batch",
+    "simulate_chunks",
     "simulate_sampled",
     "simulate_scheduled",
     "validate_certificate",
@@ -133,10 +135,12 @@ _LAZY: dict[str, tuple[str, str | None]] = {
     "EnvelopeCheck": (".simulate", "EnvelopeCheck"),
     "Trajectory": (".simulate", "Trajectory"),
     "simulate": (".simulate", "simulate"),
+    "BatchPeaks": (".sweep", "BatchPeaks"),
     "BatchTrajectory": (".sweep", "BatchTrajectory"),
     "ScheduledTrajectory": (".sweep", "ScheduledTrajectory"),
     "SpeedProfile": (".sweep", "SpeedProfile"),
     "simulate_batch": (".sweep", "simulate_batch"),
+    "simulate_chunks": (".sweep", "simulate_chunks"),
     "simulate_scheduled": (".sweep", "simulate_scheduled"),
     "SymbolicPlant": (".symbolic", "SymbolicPlant"),
     "builtin_models": (".symbolic", "builtin_models"),
@@ -215,10 +219,12 @@ if TYPE_CHECKING:
     from .simulate import EnvelopeCheck as EnvelopeCheck
     from .simulate import Trajectory as Trajectory
     from .simulate import simulate as simulate
+    from .sweep import BatchPeaks as BatchPeaks
     from .sweep import BatchTrajectory as BatchTrajectory
     from .sweep import ScheduledTrajectory as ScheduledTrajectory
     from .sweep import SpeedProfile as SpeedProfile
     from .sweep import simulate_batch as simulate_batch
+    from .sweep import simulate_chunks as simulate_chunks
     from .sweep import simulate_scheduled as simulate_scheduled
     from .symbolic import SymbolicPlant as SymbolicPlant
     from .symbolic import builtin_models as builtin_models
