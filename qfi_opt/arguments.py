@@ -39,6 +39,8 @@ def _kind(value: Any) -> str:
         return f"the text {value!r}"
     if value is None:
         return "None"
+    if isinstance(value, numbers.Real):  # every Real is also a numbers.Complex
+        return f"the number {value!r}"
     if isinstance(value, numbers.Complex):
         return f"the complex number {value!r}"
     return f"a {type(value).__name__}"

@@ -17,6 +17,7 @@ evaluation of the model, or plain eigenvalues at a parameter value inside a cert
 
 from __future__ import annotations
 
+import math
 import textwrap
 import types
 from fractions import Fraction
@@ -281,12 +282,20 @@ def test_a_matched_state_bound_holds_for_a_constant_disturbance(case: str) -> No
         assert x_ss_sq == 0 and cert.residual_gain == 0  # nothing to account for
         return
     assert x_ss_sq > 0  # the residual is not 0 in exact arithmetic
-    assert cert.residual_gain > 0 and any("sup||w||" in n for n in cert.notes)
-    # the stated claim ||x|| <= state_bound + residual_gain * W, for W making the residual's
-    # effect twice the alpha part
-    W = 2 * cert.state_bound / float(x_ss_sq) ** 0.5
+    assert cert.residual_gain > 0
+    if case == "within-tolerance":
+        # Bw is not in the range of B in exact arithmetic: the residual is a genuine mismatch,
+        # not rounding, so no state bound holds without w_max (issue 9, near-matched plants)
+        assert cert.state_bound == math.inf
+        assert any("needs w_max" in n for n in cert.notes)
+        W = 2 * certify(d, alpha=1.0, w_max=1.0).state_bound / float(x_ss_sq) ** 0.5
+    else:
+        assert any("sup||w||" in n for n in cert.notes)
+        # the stated claim ||x|| <= state_bound + residual_gain * W, for W making the
+        # residual's effect twice the alpha part
+        W = 2 * cert.state_bound / float(x_ss_sq) ** 0.5
+        assert cert.state_bound + cert.residual_gain * W >= W * float(x_ss_sq) ** 0.5 * (1 - 1e-12)
     reached = W * float(x_ss_sq) ** 0.5
-    assert cert.state_bound + cert.residual_gain * W >= reached * (1 - 1e-12)
     # with w_max = W every state bound includes it
     with_w = certify(d, alpha=1.0, w_max=W)
     assert with_w.state_bound >= reached * (1 - 1e-12)

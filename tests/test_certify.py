@@ -273,7 +273,7 @@ def test_random_plants_certificate_invariants(data, matched_plants, check_envelo
         (-1e-300, r"must be finite and >= 0"),
         (math.nan, r"must be finite and >= 0; got nan"),
         (math.inf, r"must be finite and >= 0; got inf"),
-        ("fast", r"alpha must be a number; got 'fast'"),
+        ("fast", r"alpha must be a number; got the text 'fast'"),
         (None, r"alpha must be a number; got None"),
     ],
 )

@@ -295,10 +295,10 @@ def test_exact_path_against_scipy_reference(sched):
         ({"dt": 0.0}, "dt must be positive"),
         ({"v": [30.0, 61.0]}, r"v = 61 is outside the scheduled range \[5, 60\]"),
         ({"v": [4.0]}, "outside the scheduled range"),
-        ({"v": []}, "v must be a 1-D array of speeds"),
+        ({"v": []}, r"v must be a non-empty 1-D list of numbers; got shape \(0,\)"),
         ({"x0": [0.0, 0.0, 0.0]}, r"x0 has shape \(3, 1\); expected \(2, 1\)"),
         ({"x0": np.zeros((3, 2))}, r"x0 must be finite of shape \(2,\) or \(2, 2\)"),
-        ({"method": "euler"}, "method must be 'auto', 'exact' or 'integrator'"),
+        ({"method": "euler"}, "method must be one of 'auto', 'exact' or 'integrator'; got 'euler'"),
         ({"w": "crosswind:speed=3"}, "does not take speed"),
     ],
 )
@@ -310,7 +310,9 @@ def test_batch_bad_inputs(sched, kwargs, match):
 
 
 def test_batch_needs_a_schedule(sched):
-    with pytest.raises(InputError, match="simulate_batch needs a Schedule; got Design"):
+    with pytest.raises(
+        InputError, match=r"schedule must be a Schedule \(qfi_opt.schedule\); got a Design"
+    ):
         simulate_batch(sched.design_at(30.0), v=[30.0], x0=[0, 0], w=0.0, t_final=1.0, dt=0.1)
 
 
