@@ -23,6 +23,7 @@ from .errors import InputError
 __all__ = [
     "BYTES_PER_SAMPLE_VALUE",
     "BYTES_PER_SPEED",
+    "BYTES_PER_STATE4",
     "ENV_LIMIT",
     "available_bytes",
     "format_bytes",
@@ -42,9 +43,10 @@ BYTES_PER_SPEED = 64 * 1024
 BYTES_PER_SAMPLE_VALUE = 256
 #: memory per byte of a samples file read as numbers (text, lines, the parsed array)
 BYTES_PER_FILE_BYTE = 16
-#: copies of the dense KKT matrix of a state LMI a solve holds (an estimate: cvxpy's canonical
-#: form and its stuffing, Clarabel's KKT and factors)
-LMI_COPIES = 16
+#: memory of certifying an n-state plant per n^4 (the LMIs' variables grow as n^2, their dense
+#: KKT systems as n^4): measured for random stable plants, peak RSS 0.15 GB at n = 10, 0.37 GB at
+#: n = 20, 1.98 GB at n = 30, beyond 4.9 GB and growing by 50 MB/s at n = 60
+BYTES_PER_STATE4 = 2300
 _UNITS = {"": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
 
 
@@ -117,11 +119,9 @@ def simulation_bytes(samples: float, values_per_sample: float, runs: float = 1.0
 
 
 def state_lmi_bytes(n: int) -> float:
-    """Estimated memory of the certificate's LMIs in the n x n matrix P of the closed loop
-    (``(M0, beta0)`` of A + B K): the dense KKT system of a PSD cone of n(n+1)/2 entries, held
-    :data:`LMI_COPIES` times (cvxpy's canonical form, Clarabel's factors)."""
-    entries = n * (n + 1) / 2
-    return LMI_COPIES * 8.0 * entries**2
+    """Estimated memory of certifying an n-state plant (the LMIs in the n x n matrix P of the
+    closed loop and the bounds built on them): :data:`BYTES_PER_STATE4` n^4."""
+    return BYTES_PER_STATE4 * float(n) ** 4
 
 
 def file_bytes(size: float) -> float:

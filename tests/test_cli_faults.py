@@ -121,7 +121,7 @@ HUGE = [
       "--out", "new"],
      "--disturbance samples:/dev/zero: /dev/zero is not a regular file"),
     (["certify", "p200.json", "--alpha", "1"],
-     "certifying a 200-state plant (an LMI in its 200 x 200 matrix P) needs about 51.7 GB"),
+     "certifying a 200-state plant (an LMI in its 200 x 200 matrix P) needs about 3.68 TB"),
 ]  # fmt: skip
 
 
@@ -144,7 +144,7 @@ def test_a_request_too_large_is_refused_before_work(tmp_path, monkeypatch, capsy
 def test_the_figures_are_computed():
     """The figures of the messages above, from the estimates (65.5 TB = 1e9 speeds x 64 KiB)."""
     assert resources.format_bytes(resources.sweep_bytes(1e9)) == "65.5 TB"
-    assert resources.format_bytes(resources.state_lmi_bytes(200)) == "51.7 GB"
+    assert resources.format_bytes(resources.state_lmi_bytes(200)) == "3.68 TB"  # 2300 x 200^4
     assert resources._parse_size(LIMIT) == 8 * 2**30
 
 
