@@ -1006,14 +1006,26 @@ def build_parser() -> argparse.ArgumentParser:
 LARGEST = 1e150
 
 
+def _number(text: str) -> float | None:
+    try:
+        return float(text)
+    except ValueError:
+        return None  # not a number: the option's own check names it
+
+
 def _check_magnitudes(args: argparse.Namespace) -> None:
     """Refuse numbers whose squares overflow (--alpha 1e160, --set v=1e300) before any work."""
     given = [(f"--{k.replace('_', '-')}", getattr(args, k, None)) for k in ("alpha", "w_max")]
     given += [(f"--set {k}", v) for k, v in _parse_set(getattr(args, "set", None) or []).items()]
+    given += [(f"--x0 {v}", _number(v)) for v in (getattr(args, "x0", None) or "").split(",")]
+    spec = getattr(args, "disturbance", None) or ""
+    if not spec.lower().startswith("samples:"):  # a spec's numbers, e.g. ramp:slope=1e308
+        parts = spec.partition(":")[2].split(",")
+        given += [(f"--disturbance {spec}", _number(p.partition("=")[2] or p)) for p in parts]
     for name, value in given:
         if isinstance(value, float) and math.isfinite(value) and abs(value) > LARGEST:
             raise InputError(
-                f"{name} = {value:g} is too large to compute with (its square overflows double "
+                f"{name}: {value:g} is too large to compute with (its square overflows double "
                 f"precision); give a magnitude of at most {LARGEST:g}, or change the units"
             )
 

@@ -48,8 +48,8 @@ FILES = {
 EDGE = [
     (["design", "big.json"], "beyond what double precision handles"),
     (["design", "deep.json"], "nested too deeply"),
-    (["design", "huge_int.json"], ""),
-    (["design", "four_wheel_steering", "--set", "v=1e300"], "--set v = 1e+300 is too large"),
+    (["design", "huge_int.json"], "beyond what double precision handles (OverflowError"),
+    (["design", "four_wheel_steering", "--set", "v=1e300"], "--set v: 1e+300 is too large"),
     (
         [
             "report",
@@ -65,7 +65,7 @@ EDGE = [
             "--out",
             "new",
         ],
-        "--alpha = 1e+160 is too large to compute with",
+        "--alpha: 1e+160 is too large to compute with",
     ),
     (
         [
@@ -78,7 +78,7 @@ EDGE = [
             "--out",
             "new",
         ],
-        "",
+        "1e+308 is too large to compute with",
     ),
     (["sweep", "four_wheel_steering", "--speeds", "5:inf:4", "--out", "new"], "finite START"),
 ]
