@@ -72,6 +72,7 @@ class Claim:
     replaces: tuple[int, int] | None
     created: list[Path] = field(default_factory=list)
     committed: bool = False
+    shown: str = ""  # the target as the user wrote it (for messages)
 
     @property
     def work(self) -> Path:
@@ -87,7 +88,7 @@ class Claim:
                     _replace(self.work, self.target, self.replaces, self.folder)
             except FileExistsError:
                 raise InputError(
-                    f"output folder {self.target} appeared while this run was writing it; it was "
+                    f"output folder {self.shown or self.target} appeared while this run was writing it; it was "
                     f"left as it is and nothing was written; choose another {option('out')}"
                 ) from None
             self.committed = True
@@ -205,7 +206,7 @@ def _make_claim(target: str | Path, force: bool) -> Claim:
     if force and absolute.exists():
         st = absolute.stat()
         replaces = (st.st_dev, st.st_ino)
-    return Claim(absolute, folder, replaces, created)
+    return Claim(absolute, folder, replaces, created, shown=str(target))
 
 
 @contextmanager
