@@ -385,13 +385,25 @@ def _parse_vector(text: str, name: str) -> list[float]:
         raise QfiError(f"{name} must be comma-separated numbers, e.g. 0,0; got {text!r}") from None
 
 
+def _trajectory_csv(runs: dict[str, Any], plant: Any) -> str:
+    """trajectory.csv of simulate: one row per law and time, %.17g numbers."""
+    import numpy as np
+
+    names_w = list(plant.disturbance_names)
+    header = ["law", "t", *plant.state_names, *plant.input_names, *names_w]
+    header += [f"{w}_hat" for w in names_w] + [f"e_{w}" for w in names_w]
+    lines = [",".join(header)]
+    for law, tr in runs.items():
+        data = np.hstack([tr.t[:, None], tr.x, tr.u, tr.w, tr.w_hat, tr.e])
+        lines += [law + "," + ",".join(f"{v:.17g}" for v in row) for row in data]
+    return "\n".join(lines) + "\n"
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     _check_samples_file(args.disturbance)  # these two before the heavy imports
     if args.dt_controller is None:
         dt = args.dt if args.dt is not None else args.t_final / 1000.0
         _check_simulation_size(args.t_final, dt, _SMALLEST, 2, "shorten --t-final or raise --dt")
-    import numpy as np
-
     from .certify import certify
     from .design import sign_convention, signed_gain
     from .disturbances import parse_disturbance
@@ -426,20 +438,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             check = runs["qfi"].check(certify(d, alpha=alpha, w_max=args.w_max)).as_dict()
         names_x, names_u = list(plant.state_names), list(plant.input_names)
         names_w = list(plant.disturbance_names)
-        header = [
-            "law",
-            "t",
-            *names_x,
-            *names_u,
-            *[f"{w}" for w in names_w],
-            *[f"{w}_hat" for w in names_w],
-            *[f"e_{w}" for w in names_w],
-        ]
-        lines = [",".join(header)]
-        for law, tr in runs.items():
-            data = np.hstack([tr.t[:, None], tr.x, tr.u, tr.w, tr.w_hat, tr.e])
-            lines += [law + "," + ",".join(f"{v:.17g}" for v in row) for row in data]
-        (tmp / "trajectory.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+        (tmp / "trajectory.csv").write_text(_trajectory_csv(runs, plant), encoding="utf-8")
         write_json(
             tmp / "trajectory.json",
             {
