@@ -250,7 +250,9 @@ def atomic_dir(target: str | Path, *, force: bool = False) -> Iterator[Path]:
 @contextmanager
 def _signals_held() -> Iterator[None]:
     """Hold SIGINT and SIGTERM (delivered when the block ends) in the main thread."""
-    if threading.current_thread() is not threading.main_thread():
+    if threading.current_thread() is not threading.main_thread() or not hasattr(
+        signal, "pthread_sigmask"
+    ):
         yield
         return
     held = {signal.SIGINT, signal.SIGTERM}
