@@ -164,15 +164,15 @@ def check_target(target: str | Path, *, force: bool = False) -> Path:
         raise InputError(
             f"output {path} exists and is not a folder; choose another {option('out')}"
         )
-    if path.exists() and not force:
-        raise InputError(
-            f"output folder {path} already exists; pass {option('force', True)} to replace it"
-        )
     cwd = Path(os.path.abspath(os.getcwd()))
     if path.exists() and (absolute == cwd or absolute in cwd.parents):
         raise InputError(
             f"output folder {path} is the current folder or holds it; it is never replaced; "
             f"choose a new {option('out')}"
+        )
+    if path.exists() and not force:
+        raise InputError(
+            f"output folder {path} already exists; pass {option('force', True)} to replace it"
         )
     folder = _claim_folder(absolute)
     if absolute not in _HELD and folder.exists():
