@@ -72,6 +72,7 @@ class Claim:
     replaces: tuple[int, int] | None
     created: list[Path] = field(default_factory=list)
     committed: bool = False
+    shown: str = ""  # the target as the user wrote it (for messages)
 
     @property
     def work(self) -> Path:
@@ -87,7 +88,7 @@ class Claim:
                     _replace(self.work, self.target, self.replaces, self.folder)
             except FileExistsError:
                 raise InputError(
-                    f"output folder {self.target} appeared while this run was writing it; it was "
+                    f"output folder {self.shown or self.target} appeared while this run was writing it; it was "
                     f"left as it is and nothing was written; choose another {option('out')}"
                 ) from None
             self.committed = True
@@ -163,15 +164,15 @@ def check_target(target: str | Path, *, force: bool = False) -> Path:
         raise InputError(
             f"output {path} exists and is not a folder; choose another {option('out')}"
         )
-    if path.exists() and not force:
-        raise InputError(
-            f"output folder {path} already exists; pass {option('force', True)} to replace it"
-        )
     cwd = Path(os.path.abspath(os.getcwd()))
     if path.exists() and (absolute == cwd or absolute in cwd.parents):
         raise InputError(
             f"output folder {path} is the current folder or holds it; it is never replaced; "
             f"choose a new {option('out')}"
+        )
+    if path.exists() and not force:
+        raise InputError(
+            f"output folder {path} already exists; pass {option('force', True)} to replace it"
         )
     folder = _claim_folder(absolute)
     if absolute not in _HELD and folder.exists():
@@ -205,7 +206,7 @@ def _make_claim(target: str | Path, force: bool) -> Claim:
     if force and absolute.exists():
         st = absolute.stat()
         replaces = (st.st_dev, st.st_ino)
-    return Claim(absolute, folder, replaces, created)
+    return Claim(absolute, folder, replaces, created, shown=str(target))
 
 
 @contextmanager
@@ -249,7 +250,9 @@ def atomic_dir(target: str | Path, *, force: bool = False) -> Iterator[Path]:
 @contextmanager
 def _signals_held() -> Iterator[None]:
     """Hold SIGINT and SIGTERM (delivered when the block ends) in the main thread."""
-    if threading.current_thread() is not threading.main_thread():
+    if threading.current_thread() is not threading.main_thread() or not hasattr(
+        signal, "pthread_sigmask"
+    ):
         yield
         return
     held = {signal.SIGINT, signal.SIGTERM}
