@@ -295,13 +295,13 @@ def _search(value: Any, grid: Array, steps: int, lo_end: float, hi_end: float) -
 #: around which the decay-rate LMI is solved.
 _LYAP_THETA = np.linspace(0.04, 0.96, 24)
 #: The decay-rate LMI is solved at three values of theta this far apart around the best
-#: Lyapunov-equation theta (and once more a step beyond when the best of them is at an end).
+#: Lyapunov-equation theta.
 _REFINE_STEP = 0.1
 _THETA_LO, _THETA_HI = 0.005, 0.995
 #: Up to this size (an SDP costs about a millisecond) the decay-rate LMI is searched over theta
 #: by a scan of ``_THETA_GRID`` and ``_THETA_STEPS`` golden-section steps (24 solves); above it
 #: (mid-size plants, where each solve costs about as much as everything else together) by
-#: :func:`_refine` around the best Lyapunov-equation theta (3 or 4 solves).
+#: :func:`_refine` around the best Lyapunov-equation theta (3 solves).
 _GOLDEN_MAX_N = 6
 _THETA_GRID = np.array([0.05, 0.2, 0.4, 0.6, 0.75, 0.87, 0.95, 0.99])
 _THETA_STEPS = 14
@@ -361,20 +361,13 @@ def _shifted_lyapunov(F: Array, s: Array) -> tuple[Array, Array]:
 
 
 def _refine(run: _DecaySearch, theta0: Array) -> None:
-    """Three or four decay-rate LMI solves per instance around theta0 (its best Lyapunov
-    theta; 0.5 where none): at theta0 and ``_REFINE_STEP`` either side, then, where the best of
-    the three is at an end, once more a step beyond it (the Lyapunov-equation theta is within a
+    """Three decay-rate LMI solves per instance: at theta0 (its best Lyapunov-equation theta;
+    0.5 where none) and ``_REFINE_STEP`` either side (the Lyapunov-equation theta is within a
     step of the LMI's best theta on the plants tried, and the LMI's M / |beta| is flat there)."""
     h = _REFINE_STEP
     mid = np.clip(np.where(np.isfinite(theta0), theta0, 0.5), _THETA_LO + h, _THETA_HI - h)
-    x = np.stack([mid - h, mid, mid + h])
-    y = np.stack([run(xi) for xi in x])
-    kbest = np.argmin(y, axis=0)
-    xb = x[kbest, np.arange(run.size)]
-    beyond = np.clip(np.where(kbest == 0, xb - h, xb + h), _THETA_LO, _THETA_HI)
-    need = (kbest != 1) & np.isfinite(y.min(axis=0)) & (np.abs(beyond - xb) > 0.2 * h)
-    if need.any():
-        run(np.where(need, beyond, xb), need)
+    for x in (mid, mid - h, mid + h):
+        run(x)
 
 
 def _balancing(mid: Array) -> Array:
@@ -442,9 +435,8 @@ def decay_bounds(F: Enclosure, *, search: Search = "full") -> DecayBounds:
     the Lyapunov equations' P at beta = theta s ((F - beta I)'P + P(F - beta I) = -I for 24
     values of theta in (0, 1), :func:`_shifted_lyapunov`), and the decay-rate LMI (smallest
     cond(P) at a fixed beta): "full" scans 8 values of theta and refines by golden section (14
-    steps) for n <= 6, and for larger n solves it three or four times per instance around the
-    best Lyapunov-equation theta (:func:`_refine`: three values of theta 0.1 apart, and a step
-    beyond when the best is at an end); "coarse" runs the full search at 3 anchors of the stack and one LMI solve per instance at the
+    steps) for n <= 6, and for larger n solves it three times per instance around the best
+    Lyapunov-equation theta (:func:`_refine`: three values of theta 0.1 apart); "coarse" runs the full search at 3 anchors of the stack and one LMI solve per instance at the
     anchors' interpolated best theta; "none" only P = I and F'P + PF = -I. The search ranks
     candidates by float estimates; every candidate kept is verified rigorously. Matrices that are
     not Hurwitz come back unverified.

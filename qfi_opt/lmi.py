@@ -46,6 +46,8 @@ Array = NDArray[np.float64]
 
 #: Relative strictness margin of every LMI: "<< 0" is solved as "<< -DELTA * scale * I".
 DELTA = 1e-6
+#: Decay-rate LMIs of matrices larger than this are solved with ``sdp.SEARCH_SETTINGS``.
+SEARCH_MIN_N = 6
 #: Weight of trace(X) in the state-feedback LMI's objective: keeps its optimum attained.
 X_REG = 1e-4
 
@@ -104,10 +106,15 @@ def _decay_template(n: int) -> BatchSDP:
 def decay_lmi(F: Array, beta: Array) -> BatchResult:
     """Solve the decay-rate LMI for each F (N, n, n) at its beta (N,): the smallest cond(P).
 
-    A solution gives ||exp(F t)|| <= sqrt(cond(P)) exp(beta t) (Theorem 1's M and beta).
+    A solution gives ||exp(F t)|| <= sqrt(cond(P)) exp(beta t) (Theorem 1's M and beta), once
+    verified. Above ``SEARCH_MIN_N`` it is solved with :data:`qfi_opt.sdp.SEARCH_SETTINGS`
+    (looser tolerances: each solve of a mid-size LMI costs seconds, and its P is only a
+    candidate).
     """
     F = np.asarray(F, dtype=np.float64)
-    return _decay_template(F.shape[-1]).solve(F, beta, DELTA * _scale(F))
+    n = F.shape[-1]
+    overrides = sdp.SEARCH_SETTINGS if n > SEARCH_MIN_N else None
+    return _decay_template(n).solve(F, beta, DELTA * _scale(F), overrides=overrides)
 
 
 @cache

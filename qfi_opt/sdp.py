@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from contextvars import ContextVar
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any
@@ -38,6 +39,12 @@ CLARABEL_SETTINGS: dict[str, Any] = {
     "tol_feas": 1e-8,
     "max_iter": 200,
 }
+#: Overrides for solves whose answer is only a candidate that is verified afterwards and whose
+#: optimality matters little (the decay-rate search of mid-size matrices): a looser tolerance
+#: saves a third of the iterations; soundness rests on the verification, not on the solver.
+SEARCH_SETTINGS: dict[str, Any] = {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6, "tol_feas": 1e-6}
+#: The settings overrides of the solve in progress (set by :meth:`BatchSDP.solve`).
+_OVERRIDES: ContextVar[dict[str, Any] | None] = ContextVar("clarabel_overrides", default=None)
 
 
 def _cone_rows(cone: Any) -> int | None:
@@ -101,20 +108,22 @@ def small_psd_as_soc(A: sp.csc_matrix, b: Array, cones: list[Any]) -> tuple[Any,
 def run_clarabel(q: Array, A: sp.csc_matrix, b: Array, cones: list[Any]) -> Any:
     """One Clarabel solve of min q'x s.t. b - A x in cones (the single seam to the solver).
 
-    2 x 2 PSD cones are passed to Clarabel as the equivalent second-order cones
-    (:func:`small_psd_as_soc`).
+    ``CLARABEL_SETTINGS``, with the overrides of the :class:`BatchSDP` solve in progress on top
+    (``_OVERRIDES``, e.g. ``SEARCH_SETTINGS``). 2 x 2 PSD cones are passed to Clarabel as the
+    equivalent second-order cones (:func:`small_psd_as_soc`).
     """
+    overrides = _OVERRIDES.get()
     try:
         A, b, cones = small_psd_as_soc(A, b, cones)
     except (TypeError, ValueError):  # malformed data: Clarabel reports it below
         pass
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    for key, val in CLARABEL_SETTINGS.items():
-        setattr(settings, key, val)
+    options = clarabel.DefaultSettings()
+    options.verbose = False
+    for key, val in {**CLARABEL_SETTINGS, **(overrides or {})}.items():
+        setattr(options, key, val)
     n = A.shape[1]
     try:
-        solver = clarabel.DefaultSolver(sp.csc_matrix((n, n)), q, A, b, cones, settings)
+        solver = clarabel.DefaultSolver(sp.csc_matrix((n, n)), q, A, b, cones, options)
         return solver.solve()
     except Exception as exc:  # Clarabel raises on malformed or non-finite data
         return SimpleNamespace(
@@ -346,17 +355,23 @@ class BatchSDP:
             rows.append(arr.transpose(0, *range(nd, 0, -1)).reshape(N, -1))
         return np.hstack(rows)
 
-    def solve(self, *values: Any) -> BatchResult:
+    def solve(self, *values: Any, overrides: dict[str, Any] | None = None) -> BatchResult:
         """Solve one instance per row of the stacked parameter values (same order as ``params``).
 
-        Each value has shape (N, *param.shape) or param.shape (shared by all instances).
+        Each value has shape (N, *param.shape) or param.shape (shared by all instances);
+        ``overrides``: Clarabel settings on top of ``CLARABEL_SETTINGS``.
         """
+
         theta = self._theta(values)
         N = theta.shape[0]
         Av = self._A0[None, :] + theta @ self._Ak
         bv = self._b0[None, :] + theta @ self._bk
         cv = self._c0[None, :] + theta @ self._ck
-        X, status, iters, time = self._solve_blocks(Av, bv, cv)
+        token = _OVERRIDES.set(overrides)
+        try:
+            X, status, iters, time = self._solve_blocks(Av, bv, cv)
+        finally:
+            _OVERRIDES.reset(token)
         values_out = {
             k: np.asarray((M @ X.T).T + self._out_off[k]).reshape(
                 N, *self.outputs[k].shape, order="F"

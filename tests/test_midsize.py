@@ -160,8 +160,8 @@ def test_midsize_certificate_holds_exactly_with_few_solves(monkeypatch, mid_desi
     c = qfi_opt.certify(mid_design, alpha=0.1)
     assert c.verified
     _assert_closed_loop_holds(c)
-    # the mid-size search: at most 4 decay LMI solves of the n x n closed loop
-    assert 3 <= sum(1 for s in calls if s[-1] == MID_N) <= 4
+    # the mid-size search: 3 decay LMI solves of the n x n closed loop
+    assert sum(1 for s in calls if s[-1] == MID_N) == 3
     # no looser than the best Lyapunov-equation candidate alone (the LMI only adds candidates)
     F = qfi_opt.verify.exact((mid_design.plant.A + mid_design.plant.B @ mid_design.K)[None])
     s = np.linalg.eigvals(F.mid[0]).real.max()
