@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from . import sdp
 from .errors import InfeasibleError, SolverError
+from .lmi_direct import decay_lmi_direct
 from .sdp import CLARABEL_SETTINGS, BatchResult, BatchSDP
 
 __all__ = [
@@ -107,14 +108,17 @@ def decay_lmi(F: Array, beta: Array) -> BatchResult:
     """Solve the decay-rate LMI for each F (N, n, n) at its beta (N,): the smallest cond(P).
 
     A solution gives ||exp(F t)|| <= sqrt(cond(P)) exp(beta t) (Theorem 1's M and beta), once
-    verified. Above ``SEARCH_MIN_N`` it is solved with :data:`qfi_opt.sdp.SEARCH_SETTINGS`
-    (looser tolerances: each solve of a mid-size LMI costs seconds, and its P is only a
-    candidate).
+    verified. Above ``SEARCH_MIN_N`` its Clarabel data are assembled directly
+    (:func:`qfi_opt.lmi_direct.decay_lmi_direct`: no cvxpy compilation, which costs about a
+    solve at n = 20) and it is solved with :data:`qfi_opt.sdp.SEARCH_SETTINGS` (looser
+    tolerances: each solve of a mid-size LMI costs seconds, and its P is only a candidate).
     """
     F = np.asarray(F, dtype=np.float64)
     n = F.shape[-1]
-    overrides = sdp.SEARCH_SETTINGS if n > SEARCH_MIN_N else None
-    return _decay_template(n).solve(F, beta, DELTA * _scale(F), overrides=overrides)
+    beta = np.broadcast_to(np.asarray(beta, dtype=np.float64), F.shape[:1])
+    if n > SEARCH_MIN_N:
+        return decay_lmi_direct(F, beta, DELTA * _scale(F))
+    return _decay_template(n).solve(F, beta, DELTA * _scale(F))
 
 
 @cache

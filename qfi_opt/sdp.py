@@ -170,7 +170,7 @@ class BatchSDP:
         data, self._chain, self._inverse = self._data_at(np.zeros(sum(self._sizes)))
         self.cones = dims_to_solver_cones(data["dims"])
         self.m, self.nx = data["A"].shape
-        if not self._read_tensor(data) or not self._check_map():
+        if not self._read_tensor(data) or not self._check_map(data):
             self._probe_map(data)
         self._pass_small_psd_as_soc()
         # x -> variables: affine, calibrated through cvxpy's own unpacking
@@ -217,19 +217,33 @@ class BatchSDP:
         self._c0, self._ck = cs[-1], cs[:-1]
         return True
 
-    def _check_map(self) -> bool:
-        """The map read off the tensor reproduces cvxpy's own data at a random parameter value."""
-        theta = np.random.default_rng(0).uniform(0.5, 2.0, sum(self._sizes))
-        data, _, _ = self._data_at(theta)
+    def _check_map(self, data: dict[str, Any]) -> bool:
+        """The map read off the tensor reproduces cvxpy's data at theta = 0 (``data``, from
+        ``get_problem_data``) and cvxpy's own application of its tensor at a random theta."""
+        p = sum(self._sizes)
+        theta = np.random.default_rng(0).uniform(0.5, 2.0, p)
+        self._set(theta)
+        try:
+            c, _, A, b = data["param_prob"].apply_parameters()
+        except (AttributeError, KeyError, TypeError, ValueError):
+            return False
+        self._set(np.zeros(p))
+        return self._matches(np.zeros(p), data["A"], data["b"], data["c"]) and self._matches(
+            theta, -sp.csc_matrix(A), b, c
+        )
+
+    def _matches(self, theta: Array, A_ref: Any, b_ref: Array, c_ref: Array) -> bool:
         A = sp.csc_matrix(
             (self._A0 + theta @ self._Ak, (self._rows, self._cols)), shape=(self.m, self.nx)
         )
-        ref = sp.csc_matrix(data["A"])
+        ref = sp.csc_matrix(A_ref)
+        if ref.shape != A.shape or np.shape(b_ref) != (self.m,) or np.shape(c_ref) != (self.nx,):
+            return False
         tol = 1e-12 * max(1.0, float(abs(ref).max()) if ref.nnz else 1.0)
-        return (
-            abs(A - ref).max() <= tol
-            and np.abs(self._b0 + theta @ self._bk - data["b"]).max() <= tol
-            and np.abs(self._c0 + theta @ self._ck - data["c"]).max() <= tol
+        return bool(
+            (abs(A - ref).max() if (A - ref).nnz else 0.0) <= tol
+            and np.abs(self._b0 + theta @ self._bk - b_ref).max(initial=0.0) <= tol
+            and np.abs(self._c0 + theta @ self._ck - c_ref).max(initial=0.0) <= tol
         )
 
     def _pass_small_psd_as_soc(self) -> None:
