@@ -350,6 +350,9 @@ def child(N: int) -> int:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small N, fewer repeats (< 30 s)")
+    ap.add_argument(
+        "--ratio-only", action="store_true", help="only the schedule / lqr loop ratio at N = 1000"
+    )
     ap.add_argument("--child", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child is not None:
@@ -405,11 +408,14 @@ def main(argv: list[str] | None = None) -> int:
             f"{1e6 * med[name] / n_main:9.1f}"
         )
     per_repeat = [a / b for a, b in zip(times["schedule"], times["lqr loop"], strict=True)]
-    verdict = "met" if ratio <= 1.0 else "MISSED"
+    verdict = "met" if ratio <= 0.4 else "MISSED"
     print(
         f"ratio schedule / lqr loop = {ratio:.2f} (median of per-round ratios "
-        f"{statistics.median(per_repeat):.2f}; target <= 1.0: {verdict}; aim 0.5)"
+        f"{statistics.median(per_repeat):.2f}; target <= 0.4: {verdict}; goal 0.25)"
     )
+
+    if args.ratio_only:
+        return 0
 
     # --- stages ----------------------------------------------------------------------------------
     print_stages(model, n_main, stage_runs)
