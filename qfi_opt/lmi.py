@@ -101,7 +101,7 @@ def _decay_template(n: int) -> BatchSDP:
     P, t = cp.Variable((n, n), symmetric=True), cp.Variable()
     eye = np.eye(n)
     cons = [P >> eye, P << t * eye, _sym(F.T @ P + P @ F - 2 * beta * P) << -delta * eye]
-    return BatchSDP(cp.Problem(cp.Minimize(t), cons), [F, beta, delta], {"P": P, "t": t})
+    return BatchSDP(cp.Problem(cp.Minimize(t), cons), [F, beta, delta], {"P": P, "t": t}, soc=True)
 
 
 def decay_lmi(F: Array, beta: Array) -> BatchResult:

@@ -109,14 +109,9 @@ def run_clarabel(q: Array, A: sp.csc_matrix, b: Array, cones: list[Any]) -> Any:
     """One Clarabel solve of min q'x s.t. b - A x in cones (the single seam to the solver).
 
     ``CLARABEL_SETTINGS``, with the overrides of the :class:`BatchSDP` solve in progress on top
-    (``_OVERRIDES``, e.g. ``SEARCH_SETTINGS``). 2 x 2 PSD cones are passed to Clarabel as the
-    equivalent second-order cones (:func:`small_psd_as_soc`).
+    (``_OVERRIDES``, e.g. ``SEARCH_SETTINGS``).
     """
     overrides = _OVERRIDES.get()
-    try:
-        A, b, cones = small_psd_as_soc(A, b, cones)
-    except (TypeError, ValueError):  # malformed data: Clarabel reports it below
-        pass
     options = clarabel.DefaultSettings()
     options.verbose = False
     for key, val in {**CLARABEL_SETTINGS, **(overrides or {})}.items():
@@ -156,10 +151,20 @@ class BatchSDP:
         The data, in the order ``solve`` takes them.
     outputs : mapping name -> cvxpy.Variable
         The variables to return.
+    soc : bool
+        Pass 2 x 2 PSD cones to Clarabel as second-order cones (:func:`soc_transform`: the same
+        set, ~3x faster for stacks of 2 x 2 LMIs). Only for problems whose optimum is unique
+        (e.g. the decay-rate LMI): where it is not, another solver path may end at another
+        optimal point.
     """
 
     def __init__(
-        self, problem: cp.Problem, params: Sequence[cp.Parameter], outputs: dict[str, cp.Variable]
+        self,
+        problem: cp.Problem,
+        params: Sequence[cp.Parameter],
+        outputs: dict[str, cp.Variable],
+        *,
+        soc: bool = False,
     ):
         if not problem.is_dpp():
             raise ValueError("the problem must be DPP")
@@ -172,7 +177,8 @@ class BatchSDP:
         self.m, self.nx = data["A"].shape
         if not self._read_tensor(data) or not self._check_map(data):
             self._probe_map(data)
-        self._pass_small_psd_as_soc()
+        if soc:
+            self._pass_small_psd_as_soc()
         # x -> variables: affine, calibrated through cvxpy's own unpacking
         self._inverse[-1].solver_options = {}
         self._out_off, self._out_map = self._unpack_map()

@@ -104,7 +104,9 @@ def test_soc_rewrite_keeps_the_optimum():
     plain = clarabel.DefaultSolver(
         sp.csc_matrix((n, n)), data["c"], data["A"], data["b"], cones, settings
     ).solve()
-    ours = sdp.run_clarabel(data["c"], data["A"], data["b"], cones)
+    A2, b2, cones2 = sdp.small_psd_as_soc(data["A"], data["b"], cones)
+    assert not any(isinstance(c, clarabel.PSDTriangleConeT) for c in cones2)
+    ours = sdp.run_clarabel(data["c"], A2, b2, cones2)
     assert str(plain.status) == str(ours.status) == "Solved"
     assert math.isclose(plain.obj_val, ours.obj_val, rel_tol=SOLVER_RTOL)
 
