@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from . import sdp
 from .errors import InfeasibleError, SolverError
+from .lmi_direct import decay_lmi_direct
 from .sdp import CLARABEL_SETTINGS, BatchResult, BatchSDP
 
 __all__ = [
@@ -46,6 +47,8 @@ Array = NDArray[np.float64]
 
 #: Relative strictness margin of every LMI: "<< 0" is solved as "<< -DELTA * scale * I".
 DELTA = 1e-6
+#: Decay-rate LMIs of matrices larger than this are solved with ``sdp.SEARCH_SETTINGS``.
+SEARCH_MIN_N = 6
 #: Weight of trace(X) in the state-feedback LMI's objective: keeps its optimum attained.
 X_REG = 1e-4
 
@@ -98,16 +101,24 @@ def _decay_template(n: int) -> BatchSDP:
     P, t = cp.Variable((n, n), symmetric=True), cp.Variable()
     eye = np.eye(n)
     cons = [P >> eye, P << t * eye, _sym(F.T @ P + P @ F - 2 * beta * P) << -delta * eye]
-    return BatchSDP(cp.Problem(cp.Minimize(t), cons), [F, beta, delta], {"P": P, "t": t})
+    return BatchSDP(cp.Problem(cp.Minimize(t), cons), [F, beta, delta], {"P": P, "t": t}, soc=True)
 
 
 def decay_lmi(F: Array, beta: Array) -> BatchResult:
     """Solve the decay-rate LMI for each F (N, n, n) at its beta (N,): the smallest cond(P).
 
-    A solution gives ||exp(F t)|| <= sqrt(cond(P)) exp(beta t) (Theorem 1's M and beta).
+    A solution gives ||exp(F t)|| <= sqrt(cond(P)) exp(beta t) (Theorem 1's M and beta), once
+    verified. Above ``SEARCH_MIN_N`` its Clarabel data are assembled directly
+    (:func:`qfi_opt.lmi_direct.decay_lmi_direct`: no cvxpy compilation, which costs about a
+    solve at n = 20) and it is solved with :data:`qfi_opt.sdp.SEARCH_SETTINGS` (looser
+    tolerances: each solve of a mid-size LMI costs seconds, and its P is only a candidate).
     """
     F = np.asarray(F, dtype=np.float64)
-    return _decay_template(F.shape[-1]).solve(F, beta, DELTA * _scale(F))
+    n = F.shape[-1]
+    beta = np.broadcast_to(np.asarray(beta, dtype=np.float64), F.shape[:1])
+    if n > SEARCH_MIN_N:
+        return decay_lmi_direct(F, beta, DELTA * _scale(F))
+    return _decay_template(n).solve(F, beta, DELTA * _scale(F))
 
 
 @cache

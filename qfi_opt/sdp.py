@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from contextvars import ContextVar
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any
@@ -38,6 +39,12 @@ CLARABEL_SETTINGS: dict[str, Any] = {
     "tol_feas": 1e-8,
     "max_iter": 200,
 }
+#: Overrides for solves whose answer is only a candidate that is verified afterwards and whose
+#: optimality matters little (the decay-rate search of mid-size matrices): a looser tolerance
+#: saves a third of the iterations; soundness rests on the verification, not on the solver.
+SEARCH_SETTINGS: dict[str, Any] = {"tol_gap_abs": 1e-6, "tol_gap_rel": 1e-6, "tol_feas": 1e-6}
+#: The settings overrides of the solve in progress (set by :meth:`BatchSDP.solve`).
+_OVERRIDES: ContextVar[dict[str, Any] | None] = ContextVar("clarabel_overrides", default=None)
 
 
 def _cone_rows(cone: Any) -> int | None:
@@ -101,20 +108,17 @@ def small_psd_as_soc(A: sp.csc_matrix, b: Array, cones: list[Any]) -> tuple[Any,
 def run_clarabel(q: Array, A: sp.csc_matrix, b: Array, cones: list[Any]) -> Any:
     """One Clarabel solve of min q'x s.t. b - A x in cones (the single seam to the solver).
 
-    2 x 2 PSD cones are passed to Clarabel as the equivalent second-order cones
-    (:func:`small_psd_as_soc`).
+    ``CLARABEL_SETTINGS``, with the overrides of the :class:`BatchSDP` solve in progress on top
+    (``_OVERRIDES``, e.g. ``SEARCH_SETTINGS``).
     """
-    try:
-        A, b, cones = small_psd_as_soc(A, b, cones)
-    except (TypeError, ValueError):  # malformed data: Clarabel reports it below
-        pass
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    for key, val in CLARABEL_SETTINGS.items():
-        setattr(settings, key, val)
+    overrides = _OVERRIDES.get()
+    options = clarabel.DefaultSettings()
+    options.verbose = False
+    for key, val in {**CLARABEL_SETTINGS, **(overrides or {})}.items():
+        setattr(options, key, val)
     n = A.shape[1]
     try:
-        solver = clarabel.DefaultSolver(sp.csc_matrix((n, n)), q, A, b, cones, settings)
+        solver = clarabel.DefaultSolver(sp.csc_matrix((n, n)), q, A, b, cones, options)
         return solver.solve()
     except Exception as exc:  # Clarabel raises on malformed or non-finite data
         return SimpleNamespace(
@@ -147,10 +151,20 @@ class BatchSDP:
         The data, in the order ``solve`` takes them.
     outputs : mapping name -> cvxpy.Variable
         The variables to return.
+    soc : bool
+        Pass 2 x 2 PSD cones to Clarabel as second-order cones (:func:`soc_transform`: the same
+        set, ~3x faster for stacks of 2 x 2 LMIs). Only for problems whose optimum is unique
+        (e.g. the decay-rate LMI): where it is not, another solver path may end at another
+        optimal point.
     """
 
     def __init__(
-        self, problem: cp.Problem, params: Sequence[cp.Parameter], outputs: dict[str, cp.Variable]
+        self,
+        problem: cp.Problem,
+        params: Sequence[cp.Parameter],
+        outputs: dict[str, cp.Variable],
+        *,
+        soc: bool = False,
     ):
         if not problem.is_dpp():
             raise ValueError("the problem must be DPP")
@@ -161,9 +175,10 @@ class BatchSDP:
         data, self._chain, self._inverse = self._data_at(np.zeros(sum(self._sizes)))
         self.cones = dims_to_solver_cones(data["dims"])
         self.m, self.nx = data["A"].shape
-        if not self._read_tensor(data) or not self._check_map():
+        if not self._read_tensor(data) or not self._check_map(data):
             self._probe_map(data)
-        self._pass_small_psd_as_soc()
+        if soc:
+            self._pass_small_psd_as_soc()
         # x -> variables: affine, calibrated through cvxpy's own unpacking
         self._inverse[-1].solver_options = {}
         self._out_off, self._out_map = self._unpack_map()
@@ -208,19 +223,33 @@ class BatchSDP:
         self._c0, self._ck = cs[-1], cs[:-1]
         return True
 
-    def _check_map(self) -> bool:
-        """The map read off the tensor reproduces cvxpy's own data at a random parameter value."""
-        theta = np.random.default_rng(0).uniform(0.5, 2.0, sum(self._sizes))
-        data, _, _ = self._data_at(theta)
+    def _check_map(self, data: dict[str, Any]) -> bool:
+        """The map read off the tensor reproduces cvxpy's data at theta = 0 (``data``, from
+        ``get_problem_data``) and cvxpy's own application of its tensor at a random theta."""
+        p = sum(self._sizes)
+        theta = np.random.default_rng(0).uniform(0.5, 2.0, p)
+        self._set(theta)
+        try:
+            c, _, A, b = data["param_prob"].apply_parameters()
+        except (AttributeError, KeyError, TypeError, ValueError):
+            return False
+        self._set(np.zeros(p))
+        return self._matches(np.zeros(p), data["A"], data["b"], data["c"]) and self._matches(
+            theta, -sp.csc_matrix(A), b, c
+        )
+
+    def _matches(self, theta: Array, A_ref: Any, b_ref: Array, c_ref: Array) -> bool:
         A = sp.csc_matrix(
             (self._A0 + theta @ self._Ak, (self._rows, self._cols)), shape=(self.m, self.nx)
         )
-        ref = sp.csc_matrix(data["A"])
+        ref = sp.csc_matrix(A_ref)
+        if ref.shape != A.shape or np.shape(b_ref) != (self.m,) or np.shape(c_ref) != (self.nx,):
+            return False
         tol = 1e-12 * max(1.0, float(abs(ref).max()) if ref.nnz else 1.0)
-        return (
-            abs(A - ref).max() <= tol
-            and np.abs(self._b0 + theta @ self._bk - data["b"]).max() <= tol
-            and np.abs(self._c0 + theta @ self._ck - data["c"]).max() <= tol
+        return bool(
+            (abs(A - ref).max() if (A - ref).nnz else 0.0) <= tol
+            and np.abs(self._b0 + theta @ self._bk - b_ref).max(initial=0.0) <= tol
+            and np.abs(self._c0 + theta @ self._ck - c_ref).max(initial=0.0) <= tol
         )
 
     def _pass_small_psd_as_soc(self) -> None:
@@ -346,17 +375,23 @@ class BatchSDP:
             rows.append(arr.transpose(0, *range(nd, 0, -1)).reshape(N, -1))
         return np.hstack(rows)
 
-    def solve(self, *values: Any) -> BatchResult:
+    def solve(self, *values: Any, overrides: dict[str, Any] | None = None) -> BatchResult:
         """Solve one instance per row of the stacked parameter values (same order as ``params``).
 
-        Each value has shape (N, *param.shape) or param.shape (shared by all instances).
+        Each value has shape (N, *param.shape) or param.shape (shared by all instances);
+        ``overrides``: Clarabel settings on top of ``CLARABEL_SETTINGS``.
         """
+
         theta = self._theta(values)
         N = theta.shape[0]
         Av = self._A0[None, :] + theta @ self._Ak
         bv = self._b0[None, :] + theta @ self._bk
         cv = self._c0[None, :] + theta @ self._ck
-        X, status, iters, time = self._solve_blocks(Av, bv, cv)
+        token = _OVERRIDES.set(overrides)
+        try:
+            X, status, iters, time = self._solve_blocks(Av, bv, cv)
+        finally:
+            _OVERRIDES.reset(token)
         values_out = {
             k: np.asarray((M @ X.T).T + self._out_off[k]).reshape(
                 N, *self.outputs[k].shape, order="F"

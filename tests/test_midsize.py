@@ -104,7 +104,9 @@ def test_soc_rewrite_keeps_the_optimum():
     plain = clarabel.DefaultSolver(
         sp.csc_matrix((n, n)), data["c"], data["A"], data["b"], cones, settings
     ).solve()
-    ours = sdp.run_clarabel(data["c"], data["A"], data["b"], cones)
+    A2, b2, cones2 = sdp.small_psd_as_soc(data["A"], data["b"], cones)
+    assert not any(isinstance(c, clarabel.PSDTriangleConeT) for c in cones2)
+    ours = sdp.run_clarabel(data["c"], A2, b2, cones2)
     assert str(plain.status) == str(ours.status) == "Solved"
     assert math.isclose(plain.obj_val, ours.obj_val, rel_tol=SOLVER_RTOL)
 
@@ -160,8 +162,8 @@ def test_midsize_certificate_holds_exactly_with_few_solves(monkeypatch, mid_desi
     c = qfi_opt.certify(mid_design, alpha=0.1)
     assert c.verified
     _assert_closed_loop_holds(c)
-    # the mid-size search: at most 4 decay LMI solves of the n x n closed loop
-    assert 3 <= sum(1 for s in calls if s[-1] == MID_N) <= 4
+    # the mid-size search: 3 decay LMI solves of the n x n closed loop
+    assert sum(1 for s in calls if s[-1] == MID_N) == 3
     # no looser than the best Lyapunov-equation candidate alone (the LMI only adds candidates)
     F = qfi_opt.verify.exact((mid_design.plant.A + mid_design.plant.B @ mid_design.K)[None])
     s = np.linalg.eigvals(F.mid[0]).real.max()
