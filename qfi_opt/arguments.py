@@ -129,7 +129,7 @@ def choice(value: Any, name: str, allowed: Iterable[str]) -> str:
         listed = (
             " or ".join(options)
             if len(options) <= 2
-            else ("one of " + ", ".join(options[:-1]) + " or " + options[-1])
+            else (", ".join(options[:-1]) + " or " + options[-1])
         )
         raise InputError(f"{option(name)} must be {listed}; got {value!r}")
     return value

@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -154,6 +155,22 @@ def _tan(a: Array, b: Array) -> tuple[Array, Array]:
 
 
 _UNARY[ca.OP_TAN] = _tan
+
+
+def _not(a: Array, b: Array) -> tuple[Array, Array]:
+    """Logical not (ca.if_else builds it): 1 on [0, 0], 0 on a range without 0, else [0, 1]."""
+    zero = (a == 0.0) & (b == 0.0)
+    has_zero = (a <= 0.0) & (b >= 0.0)
+    return np.where(zero, 1.0, 0.0), np.where(has_zero, 1.0, 0.0)
+
+
+_UNARY[ca.OP_NOT] = _not
+
+
+def _check_binary(op: int, ins: Any) -> None:
+    """An operation outside the tables must have two operands (else it is not supported)."""
+    if len(ins) < 2:
+        raise ModelError(f"interval evaluation does not support the CasADi operation {op}")
 
 
 def _binary(op: int, a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Array]:
@@ -288,7 +305,10 @@ class IntervalFunction:
                 a, b = work_lo[ins[0]], work_hi[ins[0]]
                 work_nan[res[0]] = work_nan[ins[0]] | _may_be_nan(op, a, b, a, b)
                 work_lo[res[0]], work_hi[res[0]] = _UNARY[op](a, b)
+                if op == ca.OP_NOT:  # an undecided indicator may switch inside
+                    jumps |= (work_lo[res[0]] != work_hi[res[0]]) | work_nan[res[0]]
             else:
+                _check_binary(op, ins)
                 a, b = work_lo[ins[0]], work_hi[ins[0]]
                 c, d = work_lo[ins[1]], work_hi[ins[1]]
                 nan = work_nan[ins[0]] | work_nan[ins[1]] | _may_be_nan(op, a, b, c, d)
@@ -353,7 +373,10 @@ def _walk_box(
             a, b = work_lo[ins[0]], work_hi[ins[0]]
             work_nan[res[0]] = work_nan[ins[0]] | _may_be_nan(op, a, b, a, b)
             work_lo[res[0]], work_hi[res[0]] = _UNARY[op](a, b)
+            if op == ca.OP_NOT:
+                jumps |= (work_lo[res[0]] != work_hi[res[0]]) | work_nan[res[0]]
         else:
+            _check_binary(op, ins)
             a, b = work_lo[ins[0]], work_hi[ins[0]]
             c, d = work_lo[ins[1]], work_hi[ins[1]]
             nan = work_nan[ins[0]] | work_nan[ins[1]] | _may_be_nan(op, a, b, c, d)

@@ -22,7 +22,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .arguments import checked, function, instance, matrix, one_of, optional, points, real
+from .arguments import checked, function, matrix, one_of, optional, real
 from .disturbances import (
     AnyDisturbance,
     Constant,
@@ -225,8 +225,7 @@ def _exact(
 
 
 @checked(
-    schedule=instance(Schedule, what="a Schedule (qfi_opt.schedule)"),
-    v=points,
+    v=matrix,
     x0=matrix,
     w_hat0=optional(matrix),
     t_final=real,

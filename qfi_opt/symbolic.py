@@ -30,6 +30,7 @@ import importlib
 import importlib.util
 import json
 import math
+import numbers
 import pkgutil
 import sys
 import tomllib
@@ -44,7 +45,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .arguments import checked, path
-from .errors import InputError, ModelError
+from .errors import InputError, ModelError, QfiError
 from .plant import LinearPlant, as_matrix
 
 __all__ = [
@@ -78,6 +79,11 @@ def parameter(
     with ``strict=False`` values ``< lower``.
     """
     meta = {"unit": unit, "doc": doc, "source": source, "lower": lower, "strict": strict}
+    if isinstance(default, bool) or not isinstance(default, numbers.Real):
+        raise ModelError(
+            f"the default of parameter({default!r}, {unit!r}, {doc!r}) must be a number; "
+            f"got {type(default).__name__}"
+        )
     return field(default=float(default), metadata=meta)
 
 
@@ -118,11 +124,14 @@ class ParameterInfo:
             )
 
 
-def _signals(module: ModuleType, attr: str) -> tuple[Signal, ...]:
+def _signals(module: ModuleType, attr: str, where: str) -> tuple[Signal, ...]:
     raw = getattr(module, attr, None)
     if raw is None:
+        raise ModelError(f"{where} does not define {attr} (a tuple of signal names)")
+    if not isinstance(raw, list | tuple):
         raise ModelError(
-            f"model {module.__name__!r} does not define {attr} (a tuple of signal names)"
+            f"{attr} of {where} must be a tuple of signal names or Signals, e.g. "
+            f'{attr} = ("x1", "x2"); got {raw!r}'
         )
     out = []
     for item in raw:
@@ -131,21 +140,24 @@ def _signals(module: ModuleType, attr: str) -> tuple[Signal, ...]:
         elif isinstance(item, str):
             out.append(Signal(item))
         else:
-            raise ModelError(
-                f"{attr} of model {module.__name__!r} must hold names or Signal, got {item!r}"
-            )
+            raise ModelError(f"{attr} of {where} must hold names or Signal, got {item!r}")
     if not out:
-        raise ModelError(f"{attr} of model {module.__name__!r} is empty")
+        raise ModelError(f"{attr} of {where} is empty")
     return tuple(out)
 
 
-def _parameter_infos(cls: Any) -> tuple[ParameterInfo, ...]:
+def _parameter_infos(cls: Any, where: str) -> tuple[ParameterInfo, ...]:
     if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
-        raise ModelError("a model's Parameters must be a dataclass (use @dataclass(frozen=True))")
+        raise ModelError(f"Parameters of {where} must be a dataclass (use @dataclass(frozen=True))")
     infos = []
     for fld in dataclasses.fields(cls):
         if fld.default is dataclasses.MISSING:
-            raise ModelError(f"parameter {fld.name} of the model has no default value")
+            raise ModelError(f"parameter {fld.name} of {where} has no default value")
+        if isinstance(fld.default, bool) or not isinstance(fld.default, numbers.Real):
+            raise ModelError(
+                f"parameter {fld.name} of {where} has the default {fld.default!r}; a parameter's "
+                f"default must be a number"
+            )
         md = fld.metadata
         infos.append(
             ParameterInfo(
@@ -346,19 +358,29 @@ class SymbolicPlant:
         return ", ".join(f"{q.name}={v:g}" for q, v in zip(self.parameter_info, p, strict=True))
 
 
+def _failure(exc: BaseException) -> str:
+    """What a model's code did wrong, in a few words."""
+    if isinstance(exc, SystemExit):
+        return (
+            f"it called sys.exit({exc.code!r}); a model must not exit (raise an exception instead)"
+        )
+    return f"{type(exc).__name__}: {exc}"
+
+
 def _build(
     module: ModuleType, name: str, source: str, digest: str, overrides: Mapping[str, Any]
 ) -> SymbolicPlant:
+    where = f"model {name!r}" if source == name else f"model file {source}"
     for attr in ("Parameters", "f"):
         if not hasattr(module, attr):
             raise ModelError(
-                f"model {name!r} does not define {attr}; a model defines Parameters, STATES, "
+                f"{where} does not define {attr}; a model defines Parameters, STATES, "
                 f"INPUTS, DISTURBANCES and f(x, u, w, p) (see qfi_opt.symbolic)"
             )
-    infos = _parameter_infos(module.Parameters)
-    states = _signals(module, "STATES")
-    inputs = _signals(module, "INPUTS")
-    dists = _signals(module, "DISTURBANCES")
+    infos = _parameter_infos(module.Parameters, where)
+    states = _signals(module, "STATES", where)
+    inputs = _signals(module, "INPUTS", where)
+    dists = _signals(module, "DISTURBANCES", where)
     n, m, nw = len(states), len(inputs), len(dists)
     x, u, w = ca.SX.sym("x", n), ca.SX.sym("u", m), ca.SX.sym("w", nw)
     p = ca.SX.sym("p", len(infos))
@@ -367,25 +389,33 @@ def _build(
         out = module.f(x, u, w, sym_params)
         # a list or tuple of scalar expressions is as good as a column
         rhs = ca.vertcat(*out) if isinstance(out, list | tuple) else ca.vertcat(out)
-    except Exception as exc:
+    except (Exception, SystemExit) as exc:  # a model's code may call sys.exit()
         raise ModelError(
-            f"f(x, u, w, p) of model {name!r} failed on CasADi symbols: {exc}"
+            f"f(x, u, w, p) of {where} failed on CasADi symbols: {_failure(exc)}"
         ) from None
     if rhs.shape != (n, 1):
         raise ModelError(
-            f"f of model {name!r} returns shape {rhs.shape}; expected ({n}, 1) for {n} states"
+            f"f of {where} returns shape {rhs.shape}; expected ({n}, 1) for {n} states"
         )
     f = ca.Function("f", [x, u, w, p], [rhs], ["x", "u", "w", "p"], ["xdot"])
     jac_exprs = [rhs, ca.jacobian(rhs, x), ca.jacobian(rhs, u), ca.jacobian(rhs, w)]
     at0 = ca.substitute(jac_exprs, [x, u, w], [ca.SX.zeros(n), ca.SX.zeros(m), ca.SX.zeros(nw)])
     jac = ca.Function("abw", [p], at0, ["p"], ["f0", "A", "B", "Bw"])
     weights: dict[str, Array] = {}
-    raw_weights = getattr(module, "WEIGHTS", {}) or {}
+    raw_weights = getattr(module, "WEIGHTS", None) or {}
+    if not isinstance(raw_weights, Mapping):
+        raise ModelError(
+            f"WEIGHTS of {where} must be a dict with any of the keys Q, R, K, L, e.g. "
+            f'WEIGHTS = {{"Q": [[1.0]]}}; got {raw_weights!r}'
+        )
     shapes = {"Q": (n, n), "R": (m, m), "K": (m, n), "L": (nw, n)}
     for key, val in dict(raw_weights).items():
         if key not in shapes:
-            raise ModelError(f"WEIGHTS of model {name!r} has unknown key {key!r}; use Q, R, K or L")
-        weights[key] = as_matrix(val, f"{key} of model {name!r}", shapes[key])
+            raise ModelError(f"WEIGHTS of {where} has unknown key {key!r}; use Q, R, K or L")
+        try:
+            weights[key] = as_matrix(val, f"{key} of {where}", shapes[key])
+        except InputError as exc:
+            raise ModelError(str(exc)) from None
     # the LQR weights a model (or plant file) does not state are Q = I, R = I (README)
     weights.setdefault("Q", np.eye(n))
     weights.setdefault("R", np.eye(m))
@@ -447,11 +477,12 @@ def _load_python_file(path: Path) -> ModuleType:
     sys.modules[mod_name] = module
     try:
         spec.loader.exec_module(module)
-    except Exception as exc:
+    except QfiError as exc:
         del sys.modules[mod_name]
-        raise ModelError(
-            f"model file {path} failed to import: {type(exc).__name__}: {exc}"
-        ) from None
+        raise ModelError(f"model file {path}: {exc}") from None
+    except (Exception, SystemExit) as exc:  # SystemExit: the model's code called sys.exit()
+        del sys.modules[mod_name]
+        raise ModelError(f"model file {path} failed to import: {_failure(exc)}") from None
     return module
 
 
