@@ -497,6 +497,11 @@ def _read_plant_file(path: Path) -> dict[str, Any]:
         raise InputError(
             f"plant file {path} is not valid {path.suffix[1:].upper()}: {exc}"
         ) from None
+    except RecursionError:
+        raise InputError(
+            f"plant file {path} is nested too deeply to read; a plant file holds matrices "
+            f"(lists of lists of numbers)"
+        ) from None
     if not isinstance(data, dict):
         raise InputError(f"plant file {path} must hold an object with keys A, B, Bw")
     missing = [k for k in ("A", "B", "Bw") if k not in data]
