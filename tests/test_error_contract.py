@@ -32,6 +32,39 @@ FILES = {
     "flat_b.json": '{"A": [[0, 1], [-1, 0]], "B": [0, 1, 2], "Bw": [0, 1]}',
 }
 
+#: The model files and plant files of the rows on types and the model contract.
+_MODEL = """
+import sys
+from dataclasses import dataclass
+from typing import Any
+
+from qfi_opt.symbolic import parameter
+
+STATES = ("x",)
+INPUTS = ("u",)
+DISTURBANCES = ("w",)
+
+
+@dataclass(frozen=True)
+class Parameters:
+    a: float = parameter(1.0, "1/s", "drift", source="test")
+
+
+def f(x: Any, u: Any, w: Any, p: Any) -> Any:
+    return p.a * x[0] + u[0] + w[0]
+"""
+FILES.update(
+    {
+        "bool.json": '{"A": [[1]], "B": [[4]], "Bw": [[true]]}',
+        "text_number.json": '{"A": [[1]], "B": [["4"]], "Bw": [[1]]}',
+        "deep.json": '{"A": ' + "[" * 3000 + "1" + "]" * 3000 + ', "B": [[1]], "Bw": [[1]]}',
+        "model_states.py": _MODEL.replace('STATES = ("x",)', "STATES = 3"),
+        "model_weights.py": _MODEL + "WEIGHTS = [1, 2]\n",
+        "model_default.py": _MODEL.replace("parameter(1.0,", 'parameter("fast",'),
+        "model_exit.py": _MODEL + "sys.exit(3)\n",
+    }
+)
+
 
 def _cell(text: str) -> str:
     text = text.strip().replace("\\|", "|")
