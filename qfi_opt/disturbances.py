@@ -501,24 +501,9 @@ def crosswind(
     return Constant(amp, label=label)
 
 
-def parse_disturbance(spec: str, plant: Any) -> AnyDisturbance:
-    """Parse a command-line disturbance, e.g. ``constant:5``, ``step:amp=1,t0=1,rise=0.5``,
-    ``ramp:slope=0.1``, ``sin:amp=1,omega=2``, ``gust:amp=1,t0=1,duration=2``,
-    ``crosswind:vw=10[,rise=1][,gust=2][,t0=0]`` or ``samples:FILE.csv`` (columns t, w1, ...).
-    """
-    kind, _, rest = spec.partition(":")
-    kind = kind.strip().lower()
-    nw = int(plant.nw)
-    if kind == "samples":
-        try:
-            data = np.loadtxt(rest, delimiter=",", ndmin=2, comments="#")
-        except (OSError, ValueError) as exc:
-            raise InputError(f"cannot read disturbance samples from {rest!r}: {exc}") from None
-        if data.shape[1] != nw + 1:
-            raise InputError(
-                f"sample file {rest!r} needs {nw + 1} columns (t, w1..w{nw}); got {data.shape[1]}"
-            )
-        return Samples(data[:, 0], data[:, 1:], label=f"samples {rest}")
+def _settings(spec: str, rest: str) -> dict[str, float]:
+    """The NAME=NUMBER settings of a disturbance spec (one bare number is the amplitude); a
+    setting given twice or several amplitudes are refused, not guessed."""
     args: dict[str, float] = {}
     positional: list[float] = []
     for item in filter(None, (s.strip() for s in rest.split(","))):
@@ -541,6 +526,28 @@ def parse_disturbance(spec: str, plant: Any) -> AnyDisturbance:
         )
     if positional:
         args["amp"] = positional[0]
+    return args
+
+
+def parse_disturbance(spec: str, plant: Any) -> AnyDisturbance:
+    """Parse a command-line disturbance, e.g. ``constant:5``, ``step:amp=1,t0=1,rise=0.5``,
+    ``ramp:slope=0.1``, ``sin:amp=1,omega=2``, ``gust:amp=1,t0=1,duration=2``,
+    ``crosswind:vw=10[,rise=1][,gust=2][,t0=0]`` or ``samples:FILE.csv`` (columns t, w1, ...).
+    """
+    kind, _, rest = spec.partition(":")
+    kind = kind.strip().lower()
+    nw = int(plant.nw)
+    if kind == "samples":
+        try:
+            data = np.loadtxt(rest, delimiter=",", ndmin=2, comments="#")
+        except (OSError, ValueError) as exc:
+            raise InputError(f"cannot read disturbance samples from {rest!r}: {exc}") from None
+        if data.shape[1] != nw + 1:
+            raise InputError(
+                f"sample file {rest!r} needs {nw + 1} columns (t, w1..w{nw}); got {data.shape[1]}"
+            )
+        return Samples(data[:, 0], data[:, 1:], label=f"samples {rest}")
+    args = _settings(spec, rest)
 
     def take(*allowed: str) -> dict[str, float]:
         unknown = sorted(set(args) - set(allowed))
