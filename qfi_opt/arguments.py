@@ -36,9 +36,11 @@ def _kind(value: Any) -> str:
     if isinstance(value, bool | np.bool_):
         return "a boolean"
     if isinstance(value, str | bytes):
-        return f"the text {value!r}"
+        return repr(value)
     if value is None:
         return "None"
+    if isinstance(value, numbers.Real):
+        return repr(value)
     if isinstance(value, numbers.Complex):
         return f"the complex number {value!r}"
     return f"a {type(value).__name__}"
@@ -50,7 +52,11 @@ def real_array(value: Any, name: str) -> Array:
     Refused: booleans, text, None, complex numbers (also with a zero imaginary part), ragged
     nestings and objects that are not real numbers. Finiteness is the caller's check.
     """
-    if isinstance(value, str | bytes | bool | np.bool_) or value is None:
+    if isinstance(value, str | bytes):
+        raise InputError(
+            f"{name} must be a matrix of numbers; got the text {value!r} (write numbers unquoted)"
+        )
+    if isinstance(value, bool | np.bool_) or value is None:
         raise InputError(f"{name} must be a matrix of numbers; got {_kind(value)}")
     if isinstance(value, dict | set | frozenset):
         raise InputError(f"{name} must be a matrix of numbers; got a {type(value).__name__}")
@@ -168,7 +174,7 @@ def integer(value: Any, name: str) -> int:
     """A whole number (not a boolean), as an int."""
     if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Integral):
         if not (isinstance(value, float) and value.is_integer()):
-            raise InputError(f"{option(name)} must be a whole number; got {_kind(value)}")
+            raise InputError(f"{option(name)} must be an integer; got {_kind(value)}")
     return int(value)
 
 
@@ -199,14 +205,10 @@ def instance(*types: type, what: str) -> Rule:
     return check
 
 
-def grid(value: Any, name: str) -> Array:
-    """A non-empty 1-D grid of real numbers."""
-    arr = real_array(value, option(name))
-    if arr.ndim != 1 or arr.size == 0:
-        raise InputError(
-            f"{option(name)} must be a non-empty 1-D list of numbers; got shape {arr.shape}"
-        )
-    return arr
+def grid(value: Any, name: str) -> Any:
+    """A grid of real numbers (its shape, 1-D with enough points, is the function's check)."""
+    real_array(value, option(name))
+    return value
 
 
 P = ParamSpec("P")
@@ -241,12 +243,6 @@ def checked(**rules: Rule) -> Callable[[Callable[P, T]], Callable[P, T]]:
 
 #: The CasADi integrator plugins a simulation may use.
 PLUGINS = ("cvodes", "idas", "rk", "collocation")
-
-
-def points(value: Any, name: str) -> Array:
-    """One number or a non-empty 1-D list of numbers."""
-    arr = real_array(value, option(name))
-    return grid(arr.reshape(1) if arr.ndim == 0 else arr, name)
 
 
 def function(value: Any, name: str) -> Any:

@@ -17,6 +17,7 @@ evaluation of the model, or plain eigenvalues at a parameter value inside a cert
 
 from __future__ import annotations
 
+import math
 import textwrap
 import types
 from fractions import Fraction
@@ -262,7 +263,8 @@ def test_a_matched_state_bound_holds_for_a_constant_disturbance(case: str) -> No
     # With the float gains the residual r is not 0 (1e-10 relative: below MATCH_RTOL, so the
     # design counts as matched; 4WS: ~5e-16), and w = W constant (dw/dt = 0 <= alpha) drives x to
     # -(A + B K)^-1 r W, as large as W is. The certificate must account for it: its state bounds
-    # hold up to residual_gain * sup||w|| (stated in its notes), and with w_max they include it.
+    # hold up to residual_gain * sup||w|| (stated in its notes) when r is proven rounding, they
+    # need w_max when it is not (a genuine mismatch below MATCH_RTOL), and with w_max they include it.
     if case == "within-tolerance":
         plant = LinearPlant(
             np.array([[0.0, 1.0], [-1.0, -1.0]]),
@@ -281,6 +283,13 @@ def test_a_matched_state_bound_holds_for_a_constant_disturbance(case: str) -> No
         assert x_ss_sq == 0 and cert.residual_gain == 0  # nothing to account for
         return
     assert x_ss_sq > 0  # the residual is not 0 in exact arithmetic
+    if case == "within-tolerance":
+        # a genuine mismatch (1e-10, not rounding): no state bound without sup ||w||
+        assert math.isinf(cert.state_bound) and any("needs w_max" in n for n in cert.notes)
+        W = 1e6
+        with_w = certify(d, alpha=1.0, w_max=W)
+        assert with_w.state_bound >= W * float(x_ss_sq) ** 0.5 * (1 - 1e-12)
+        return
     assert cert.residual_gain > 0 and any("sup||w||" in n for n in cert.notes)
     # the stated claim ||x|| <= state_bound + residual_gain * W, for W making the residual's
     # effect twice the alpha part
