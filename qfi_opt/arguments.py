@@ -39,7 +39,7 @@ def _kind(value: Any) -> str:
         return repr(value)
     if value is None:
         return "None"
-    if isinstance(value, numbers.Real):
+    if isinstance(value, numbers.Real):  # every Real is also a numbers.Complex
         return repr(value)
     if isinstance(value, numbers.Complex):
         return f"the complex number {value!r}"

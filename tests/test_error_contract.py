@@ -30,6 +30,8 @@ FILES = {
     "bad_l.json": '{"A": [[1]], "B": [[4]], "Bw": [[1]], "L": [[-1]]}',
     "broken.json": "{not json",
     "flat_b.json": '{"A": [[0, 1], [-1, 0]], "B": [0, 1, 2], "Bw": [0, 1]}',
+    "huge_a.json": '{"A": [[1e308, 1], [0, 1e308]], "B": [[0], [1]], "Bw": [[0], [1]]}',
+    "deep.json": '{"A": ' + "[" * 5000 + "]" * 5000 + "}",
 }
 
 #: The model files and plant files of the rows on types and the model contract.
@@ -57,7 +59,6 @@ FILES.update(
     {
         "bool.json": '{"A": [[1]], "B": [[4]], "Bw": [[true]]}',
         "text_number.json": '{"A": [[1]], "B": [["4"]], "Bw": [[1]]}',
-        "deep.json": '{"A": ' + "[" * 3000 + "1" + "]" * 3000 + ', "B": [[1]], "Bw": [[1]]}',
         "model_states.py": _MODEL.replace('STATES = ("x",)', "STATES = 3"),
         "model_weights.py": _MODEL + "WEIGHTS = [1, 2]\n",
         "model_default.py": _MODEL.replace("parameter(1.0,", 'parameter("fast",'),
