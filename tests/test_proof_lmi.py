@@ -147,15 +147,20 @@ def test_decay_lmi_at_a_fixed_rate_is_optimal(l1, l2, a, theta):
     assert w[-1] / w[0] <= want * (1 + COND_RTOL), (w[-1] / w[0], want)
 
 
-def test_common_lyapunov_of_one_matrix_is_the_decay_lmi():
-    lam, a = 1.0, 10.0
-    F = np.array([[-lam, a], [0.0, -lam]])
-    betas = [-0.3, -0.6]
-    for beta, P in zip(betas, lmi.common_lyapunov([F], betas), strict=True):
+@pytest.mark.parametrize(("l1", "l2", "a"), TRIANGULAR[:4])
+def test_common_lyapunov_of_one_matrix_is_the_decay_lmi(l1, l2, a):
+    # the optima of the non-Jordan cases have q != 0 (a P that is not diagonal); a rate faster
+    # than the spectral abscissa is infeasible (None) and the later rates are still solved
+    F = np.array([[-l1, a], [0.0, -l2]])
+    s = min(l1, l2)
+    betas = [-1.2 * s, -0.3 * s, -0.6 * s]
+    out = lmi.common_lyapunov([F], betas)
+    assert len(out) == 3 and out[0] is None
+    for beta, P in zip(betas[1:], out[1:], strict=True):
         assert P is not None
         w = np.linalg.eigvalsh(P)
-        want = triangular_min_cond(lam, lam, a, beta)
-        assert want * (1 - 1e-9) <= w[-1] / w[0] <= want * (1 + COND_RTOL)
+        want = triangular_min_cond(l1, l2, a, beta)
+        assert want * (1 - 1e-9) <= w[-1] / w[0] <= want * (1 + COND_RTOL), (w, want)
         assert np.linalg.eigvalsh(F.T @ P + P @ F - 2 * beta * P)[-1] < 0
 
 
