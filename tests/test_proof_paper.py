@@ -191,3 +191,35 @@ def test_example_5_1_by_hand():
     d = qfi_opt.design(qfi_opt.load_model("scalar_input").linearize())
     assert d.K[0, 0] == pytest.approx(K, rel=1e-9)
     assert d.Kw[0, 0] == -0.25 and d.L[0, 0] == 0.25
+
+
+def test_the_typed_copies_of_example_5_1_match_eq_20():
+    # eq. (20) as printed: x' = x + 4 u + w; L = 0.25 and the 4WS L = [0.5, 0.1667] (sec. 5.2)
+    import test_interop
+    import test_simulate
+
+    plant = qfi_opt.load_model("scalar_input").linearize()
+    assert (test_interop.SCALAR_A, test_interop.SCALAR_B, test_interop.SCALAR_BW) == (1.0, 4.0, 1.0)
+    assert (plant.A[0, 0], plant.B[0, 0], plant.Bw[0, 0]) == (1.0, 4.0, 1.0)
+    assert test_interop.SCALAR_P == pytest.approx((1 + math.sqrt(17)) / 16, rel=FLOAT_RTOL)
+    assert test_simulate.L_PAPER_52 == PRINTED_L
+
+
+def test_the_sampled_stability_limit_of_example_5_1_by_zero_order_hold():
+    # test_discrete's closed form h < ln(1 + 2 / sqrt 17) checked against the zero-order hold
+    # computed by scipy: [[Ad, Bd], [0, 1]] = expm([[a, b], [0, 0]] h), then |Ad + Bd K| = 1
+    import test_discrete
+
+    K = -(1 + math.sqrt(17)) / 4
+
+    def closed_loop(h: float) -> float:
+        E = scipy.linalg.expm(np.array([[1.0, 4.0], [0.0, 0.0]]) * h)
+        return E[0, 0] + E[0, 1] * K
+
+    h = test_discrete.H_MAX_51
+    assert abs(closed_loop(h)) == pytest.approx(1.0, rel=1e-12)
+    assert abs(closed_loop(h * (1 - 1e-6))) < 1.0 < abs(closed_loop(h * (1 + 1e-6)))
+    # eq. (D5): the sampled observer gain (1 - e^{-h/4}) / (e^h - 1), against the ZOH of w
+    for h in (0.01, 0.1, 0.3):
+        Bwd = scipy.linalg.expm(np.array([[1.0, 1.0], [0.0, 0.0]]) * h)[0, 1]  # e^h - 1
+        assert test_discrete._ld_51(h) == pytest.approx((1 - math.exp(-h / 4)) / Bwd, rel=1e-12)
