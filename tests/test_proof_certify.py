@@ -136,6 +136,8 @@ def test_an_optimistic_decay_estimate_is_never_proven(monkeypatch, good, name, f
         assert_decay_proven(F, b.M, b.beta, b.P)
     if factor <= 1e-9:  # within the slack: still proven
         assert b.verified
+    if factor <= 1e-4:  # the slack grows tenfold per round (8 rounds from ~1e-9 |beta|): the
+        assert b.verified  # estimate is raised until proven, not refused
 
 
 def test_a_best_decay_rate_in_closed_form():
