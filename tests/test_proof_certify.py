@@ -464,3 +464,25 @@ def test_expm_step_encloses_the_exact_exponential():
             for j in range(2):
                 assert mid[i][j] - rad[i][j] <= S[i][j] - R, (tau, i, j)
                 assert S[i][j] + R <= mid[i][j] + rad[i][j], (tau, i, j)
+
+
+@pytest.mark.parametrize("c", [3.0, 5.0, 7.0, 1e6 + 1])  # fl(sqrt 3)^2 < 3: the root falls short
+def test_m_covers_the_rounding_of_its_square_root_with_exact_eigenvalue_bounds(monkeypatch, c):
+    # M = sqrt(p_hi / p_lo) rounded up (_UP): shown with the tightest valid bounds, the exact
+    # eigenvalues 1 and c of P = diag(1, c) (min_eig_lower's own bounds are looser by far more
+    # than the rounding, so they hide it); F = -I, F'P + PF = -2 P: beta = -1, M^2 >= c exactly
+    P = np.diag([1.0, c])[None]
+    lower, upper = cm.min_eig_lower, cm.max_eig_upper
+
+    def exact_lower(S):
+        return np.array([1.0]) if S is P or np.array_equal(S, P) else lower(S)
+
+    def exact_upper(S):
+        return np.array([c]) if np.array_equal(S, P) else upper(S)
+
+    monkeypatch.setattr(cm, "min_eig_lower", exact_lower)
+    monkeypatch.setattr(cm, "max_eig_upper", exact_upper)
+    b = cm.verify_decay(exact(-np.eye(2)[None]), P).at(0)
+    assert b.verified
+    assert Fraction(b.M) ** 2 >= Fraction(c)
+    assert_decay_proven(-np.eye(2), b.M, b.beta, b.P)
