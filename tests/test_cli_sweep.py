@@ -4,8 +4,15 @@ JSON, plots of both against speed, a progress bar on long sweeps, and its failur
 from __future__ import annotations
 
 import csv
+import fcntl
 import json
 import math
+import os
+import re
+import struct
+import subprocess
+import sys
+import termios
 from pathlib import Path
 
 import matplotlib.image
@@ -209,13 +216,71 @@ def test_existing_out_needs_force(tmp_path, capsys):
     ]
 
 
-def test_progress_bar_on_a_long_sweep(tmp_path, capsys):
+def _on_a_terminal(tmp_path: Path, *extra: str) -> str:
+    """Run a sweep in a subprocess whose stderr is a terminal (a pty); what it showed there."""
+    master, slave = os.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))  # 120 columns
+    argv = [sys.executable, "-m", "qfi_opt", "sweep", "four_wheel_steering", "--speeds",
+            "5:60:3", *extra, "--out", str(tmp_path / f"s{len(extra)}")]  # fmt: skip
+    try:
+        done = subprocess.run(argv, stderr=slave, stdout=subprocess.PIPE, timeout=600)
+    finally:
+        os.close(slave)
+    assert done.returncode == 0
+    shown = b""
+    while True:
+        try:
+            chunk = os.read(master, 65536)
+        except OSError:  # EIO: the terminal's other side is closed and drained
+            break
+        if not chunk:
+            break
+        shown += chunk
+    os.close(master)
+    return shown.decode(errors="replace")
+
+
+def test_progress_bar_only_on_a_terminal(tmp_path, capsys):
+    """A tqdm bar with the rate and the time left on a terminal; nothing on a pipe or with
+    --quiet (issue 12)."""
     out = tmp_path / "sweep"
-    assert _sweep(out, "--alpha", str(ALPHA), speeds="5:60:200") == 0
+    assert _sweep(out, "--alpha", str(ALPHA), speeds="5:60:3") == 0
     cap = capsys.readouterr()
-    assert "200 speeds, certified over [5, 60]" in cap.out
-    assert "sweep [" in cap.err
-    assert "100%" in cap.err and cap.err.endswith("\n")
-    assert "qfi-opt: error" not in cap.err
-    _, rows = _read_csv(out / "sweep.csv")
-    assert len(rows) == 200
+    assert "3 speeds, certified over [5, 60]" in cap.out
+    assert cap.err == ""  # stderr is not a terminal here
+    shown = _on_a_terminal(tmp_path)
+    assert re.search(r"sweep: +100%\|", shown), shown
+    assert re.search(r"100/100 \[\d\d:\d\d<\d\d:\d\d, +[\d.]+(%/s|s/%)", shown), shown
+    assert _on_a_terminal(tmp_path, "--quiet") == ""
+
+
+def test_sweep_simulate_writes_the_peaks_of_every_grid_speed(tmp_path, capsys):
+    """--simulate: peaks.csv holds max_t ||x|| and max_t ||e|| of each grid speed's run from rest
+    (the maxima of simulate_batch's keep="all" trajectories) and the envelope ratios (<= 1 for a
+    certified schedule and a disturbance within alpha)."""
+    spec, out = "crosswind:vw=10,gust=2,t0=1", tmp_path / "sw"
+    rc = main(["sweep", "four_wheel_steering", "--speeds", SPEEDS, "--alpha", str(ALPHA),
+               "--out", str(out), "--simulate", spec, "--t-final", "5"])  # fmt: skip
+    assert rc == 0
+    assert "peaks.csv" in capsys.readouterr().out
+    with open(out / "peaks.csv", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    s = schedule(load_model("four_wheel_steering"), "v", GRID, alpha=ALPHA)
+    from qfi_opt import simulate_batch
+
+    tr = simulate_batch(s, v=GRID, x0=np.zeros(2), w=spec, t_final=5.0, dt=0.01)
+    np.testing.assert_array_equal([float(r["v"]) for r in rows], GRID)
+    got_x = np.array([float(r["peak_x"]) for r in rows])
+    got_e = np.array([float(r["peak_e"]) for r in rows])
+    np.testing.assert_allclose(got_x, np.linalg.norm(tr.x, axis=2).max(axis=1), rtol=1e-12)
+    np.testing.assert_allclose(got_e, np.linalg.norm(tr.e, axis=2).max(axis=1), rtol=1e-12)
+    ratios = np.array([float(r["error_ratio"]) for r in rows])
+    assert np.all((ratios > 0) & (ratios <= 1.0))
+
+
+def test_sweep_simulate_bad_spec_fails_before_the_sweep(tmp_path, capsys):
+    out = tmp_path / "sw"
+    rc = main(["sweep", "four_wheel_steering", "--speeds", SPEEDS, "--out", str(out),
+               "--simulate", "crosswind:speed=3"])  # fmt: skip
+    assert rc == USAGE and not out.exists()
+    assert "does not take speed" in capsys.readouterr().err

@@ -25,7 +25,7 @@ Array = NDArray[np.float64]
 #: Bisections allowed per cell by default.
 DEPTH = 8
 #: Further bisections of a proven piece, by default, to tighten its bounds.
-REFINE = 4
+REFINE = 8
 #: Largest number of sub-boxes a box may be split into up front (the product of ``splits``).
 MAX_SPLIT_BOXES = 10**7
 
@@ -128,6 +128,8 @@ def check_uncertain(
             value = float(value)
         except (TypeError, ValueError):
             raise InputError(f"nominal {name} must be a number; got {value!r}") from None
+        if not math.isfinite(value):
+            raise InputError(f"nominal {name} = {value:g} is not finite; give a finite value")
         if not a <= value <= b:
             raise InputError(
                 f"the nominal {name} = {value:g} is outside its uncertain range [{a:g}, {b:g}]; "
@@ -165,8 +167,8 @@ class RobustOptions:
     ``alpha`` bounds ||dw/dt|| and ``w_max`` bounds ||w||: an off-nominal car's state and error
     bounds need both (the mismatch feeds w itself into the loop); without them only stability is
     certified. ``depth``: bisections allowed per cell; ``refine``: bisections a proven piece
-    may still take (within ``depth``) to tighten its bounds where only the Lyapunov route gave
-    one (each doubles that piece's cost).
+    may still take (within ``depth``) to tighten its bounds while they exceed 1.25 times its
+    cell's floor (:func:`qfi_opt.robust.cells._near_floor`; each doubles that piece's cost).
     """
 
     alpha: float | None = None

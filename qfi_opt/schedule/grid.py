@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .. import lmi
+from ..arguments import checked, grid, instance, integer, matrix, one_of, optional, real
 from ..certify import certify_arrays
 from ..design import check_weight, lqr_many
 from ..errors import AssumptionError, InfeasibleError, InputError, option
@@ -29,7 +30,7 @@ from ..symbolic import SymbolicPlant
 from .core import Schedule, _Draft
 from .enclosure import _PlantIntervals
 from .intervals import _certify_intervals
-from .matching import _check_matching_between
+from .matching import _check_matching_between, withdraw_unmatched_points
 from .time_varying import time_varying_certificate
 
 Array = NDArray[np.float64]
@@ -207,6 +208,22 @@ def _observer_gains(
     return np.broadcast_to(L, (N, nw, n)).copy()
 
 
+@checked(
+    parameter=instance(str, what="the name of a parameter"),
+    grid=grid,
+    Q=optional(matrix),
+    R=optional(matrix),
+    alpha=optional(real),
+    observer=one_of("scheduled", "constant"),
+    K_method=one_of("lqr", "lmi"),
+    state_decay=optional(real),
+    observer_decay=optional(real),
+    max_observer_gain=optional(real),
+    depth=integer,
+    search=one_of("coarse", "full"),
+    rate_bound=optional(real),
+    w_max=optional(real),
+)
 def schedule(
     plant: SymbolicPlant,
     parameter: str,
@@ -297,7 +314,7 @@ def schedule(
     K = _state_feedback(A, B, Qm, Rm, opts, [f"{parameter} = {v:g}" for v in g])
     L = _observer_gains(A, B, Bw, K, observer, opts)
     report(0.25, "gains designed")
-    pts = certify_arrays(A, B, Bw, K, Kw, L, search=search)
+    pts, _ = withdraw_unmatched_points(certify_arrays(A, B, Bw, K, Kw, L, search=search), B, Kw, Bw)
     report(0.55, "grid points certified")
     draft = _Draft(g, K, L, pts, observer, plant.n, plant.nw)
     pi = _PlantIntervals.build(plant, parameter)
