@@ -48,7 +48,7 @@ FILES = {
 EDGE = [
     (["design", "big.json"], "beyond what double precision handles"),
     (["design", "deep.json"], "nested too deeply"),
-    (["design", "huge_int.json"], "beyond what double precision handles (OverflowError"),
+    (["design", "huge_int.json"], "A has an entry too large for a float64"),
     (["design", "four_wheel_steering", "--set", "v=1e300"], "--set v: 1e+300 is too large"),
     (
         [
