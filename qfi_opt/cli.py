@@ -187,6 +187,36 @@ def _add_robust_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_bulk_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("scale-out and streaming (qfi_opt.distributed)")
+    g.add_argument(
+        "--dask",
+        metavar="ADDRESS",
+        help="run the bulk work on a Dask cluster: a scheduler's address (tcp://HOST:8786) or "
+        "local:N (a LocalCluster of N worker processes, closed at the end)",
+    )
+    g.add_argument("--chunk", type=int, metavar="N", help="cells (speeds for simulations) per task")
+    g.add_argument(
+        "--stream",
+        metavar="FILE.parquet",
+        help="write every uncertain cell (speed interval x sub-box) to this Parquet file as the "
+        "chunks finish; the summaries stay in the JSON (replaced only with --force)",
+    )
+
+
+def _bulk(args: argparse.Namespace) -> dict[str, Any]:
+    """``chunk`` and ``stream`` of the bulk entry points (only those given); ``client`` is
+    added inside ``qfi_opt.distributed.cluster(args.dask)``."""
+    from .distributed import Stream
+
+    out: dict[str, Any] = {}
+    if args.chunk is not None:
+        out["chunk"] = args.chunk
+    if args.stream is not None:
+        out["stream"] = Stream.of(Stream(Path(args.stream), force=args.force))
+    return out
+
+
 def _add_sign_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--sign",
@@ -589,6 +619,7 @@ class _Progress:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
+    from .distributed import cluster
     from .figures import plot_bounds, plot_gains
     from .interop import check_file_target, schedule_csv_text, schedule_to_mat
     from .output import atomic_dir, check_target, write_json
@@ -603,18 +634,22 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     speeds = _parse_speeds(args.speeds)
     model = load_model(args.model, **_parse_set(args.set))
     progress = _Progress(sys.stderr.isatty() or speeds.size >= 200)
-    s = schedule(
-        model,
-        args.parameter,
-        speeds,
-        alpha=args.alpha,
-        observer=args.observer,
-        depth=args.depth,
-        rate_bound=args.rate_bound,
-        progress=progress,
-        **_schedule_options(args),
-        **_robust_options(args),
-    )
+    bulk = _bulk(args)
+    with cluster(args.dask) as client:
+        s = schedule(
+            model,
+            args.parameter,
+            speeds,
+            alpha=args.alpha,
+            observer=args.observer,
+            depth=args.depth,
+            rate_bound=args.rate_bound,
+            progress=progress,
+            **_schedule_options(args),
+            **_robust_options(args),
+            **bulk,
+            **({} if client is None else {"client": client}),
+        )
     rows = s.table()
     with atomic_dir(args.out, force=args.force) as tmp:
         text = schedule_csv_text(s, sign=args.sign)
@@ -664,6 +699,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 def _cmd_report(args: argparse.Namespace) -> int:
     import signal
 
+    from .distributed import cluster
     from .output import check_target
     from .report import report
 
@@ -675,24 +711,28 @@ def _cmd_report(args: argparse.Namespace) -> int:
         raise SystemExit(128 + signum)  # unwinds through atomic_dir, which removes its temp folder
 
     previous = signal.signal(signal.SIGTERM, _terminate)
+    bulk = _bulk(args)
     try:
-        r = report(
-            args.model,
-            speeds,
-            alpha=args.alpha,
-            out=args.out,
-            force=args.force,
-            parameter=args.parameter,
-            parameters=_parse_set(args.set),
-            disturbance=args.disturbance,
-            t_final=args.t_final,
-            dt=args.dt,
-            observer=args.observer,
-            progress=progress,
-            dt_controller=args.dt_controller,
-            **_schedule_options(args),
-            **_robust_options(args),
-        )
+        with cluster(args.dask) as client:
+            r = report(
+                args.model,
+                speeds,
+                alpha=args.alpha,
+                out=args.out,
+                force=args.force,
+                parameter=args.parameter,
+                parameters=_parse_set(args.set),
+                disturbance=args.disturbance,
+                t_final=args.t_final,
+                dt=args.dt,
+                observer=args.observer,
+                progress=progress,
+                dt_controller=args.dt_controller,
+                **_schedule_options(args),
+                **_robust_options(args),
+                **bulk,
+                **({} if client is None else {"client": client}),
+            )
     finally:
         signal.signal(signal.SIGTERM, previous)
     line = r.verdict + (f": {r.reason}" if r.reason else "")
@@ -811,6 +851,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sign_arg(p)
     _add_design_args(p, single=False)
     _add_robust_args(p)
+    _add_bulk_args(p)
     _add_out_args(p)
     p.set_defaults(func=_cmd_sweep)
     p = sub.add_parser(
@@ -835,6 +876,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_design_args(p, single=False)
     _add_robust_args(p)
+    _add_bulk_args(p)
     _add_out_args(p)
     p.set_defaults(func=_cmd_report)
     p = sub.add_parser("reproduce", help="reproduce the paper's Figs. 2, 3, 5 and its numbers")

@@ -234,6 +234,8 @@ def simulate_batch(
     w_hat0: ArrayLike | None = None,
     compensate: bool = True,
     method: Literal["auto", "exact", "integrator"] = "auto",
+    client: Any = None,
+    chunk: int | None = None,
 ) -> BatchTrajectory:
     """Simulate the scheduled law at N constant speeds at once.
 
@@ -252,9 +254,22 @@ def simulate_batch(
         "exact": exact discretisation (linear models only), w cubic between samples;
         "integrator": the CasADi integrator of :func:`qfi_opt.simulate` at every speed;
         "auto": "exact" when the model's f is linear in x, u, w, else "integrator".
+    client : dask.distributed.Client, optional
+        Simulate chunks of ``chunk`` speeds on the cluster's workers
+        (:mod:`qfi_opt.distributed`); every speed is simulated on its own, so the result is the
+        same to the last bit.
+    chunk : int, optional
+        Speeds per chunk (with or without a client).
     """
     if not isinstance(schedule, Schedule):
         raise InputError(f"simulate_batch needs a Schedule; got {type(schedule).__name__}")
+    if client is not None or chunk is not None:
+        from . import distributed
+
+        return distributed.simulate_batch(
+            schedule, client=client, chunk=chunk, v=v, x0=x0, w=w, t_final=t_final, dt=dt,
+            w_hat0=w_hat0, compensate=compensate, method=method,
+        )  # fmt: skip
     vv = np.atleast_1d(np.asarray(v, dtype=np.float64))
     if vv.ndim != 1 or vv.size == 0:
         raise InputError(f"v must be a 1-D array of speeds; got shape {vv.shape}")

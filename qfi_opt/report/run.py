@@ -167,11 +167,12 @@ def _with_presets(plant: SymbolicPlant, given: set[str]) -> tuple[SymbolicPlant,
     return out, {name: source for name, (_, source) in use.items()}
 
 
-def _simulate(s: Schedule, inp: _Inputs) -> _Runs:
-    """The QFI law at every grid speed (checked against its certificate), and LQR at three."""
+def _simulate(s: Schedule, inp: _Inputs, bulk: Mapping[str, Any]) -> _Runs:
+    """The QFI law at every grid speed (checked against its certificate), and LQR at three;
+    ``bulk``: the client and chunk of the grid's simulations (:mod:`qfi_opt.distributed`)."""
     N = s.grid.size
     sim: dict[str, Any] = {"x0": inp.x0, "w": inp.w, "t_final": inp.t_final, "dt": inp.dt}
-    qfi = simulate_batch(s, v=s.grid, **sim)  # exact discretisation for a linear model
+    qfi = simulate_batch(s, v=s.grid, **sim, **bulk)  # exact discretisation for a linear model
     dists = qfi.disturbances
     runs = [qfi.at(k, s) for k in range(N)]
     linear = inp.plant.is_linear
@@ -375,6 +376,9 @@ def report(
     w_max: float | None = None,
     splits: Mapping[str, int] | None = None,
     dt_controller: float | None = None,
+    client: Any = None,
+    chunk: int | None = None,
+    stream: Any = None,
 ) -> ReportResult:
     """Write the bound certification report of a model over a speed grid.
 
@@ -415,6 +419,11 @@ def report(
         Also the sampled controller with this period [s] (:mod:`qfi_opt.report.sampled`): its
         certificate at every grid speed and its simulation at the three response speeds on the
         model's own f (t_final a whole number of periods).
+    client, chunk, stream
+        A dask.distributed.Client for the bulk work (the uncertain cells and the grid's
+        simulations, ``chunk`` cells or speeds per task) and a Parquet file for the cells, as
+        :func:`qfi_opt.schedule` takes them (:mod:`qfi_opt.distributed`); the report is the same
+        with and without a cluster.
 
     Returns
     -------
@@ -431,6 +440,7 @@ def report(
     if nominal:  # the nominal car is the model's: its parameters, simulations and gains
         inp = dataclasses.replace(inp, plant=inp.plant.with_values(**nominal))
     h = check_dt_controller(dt_controller, inp.t_final)
+    bulk = {k: v for k, v in (("client", client), ("chunk", chunk)) if v is not None}
     step = progress or (lambda fraction, stage: None)
     s = schedule(
         inp.plant, parameter, inp.grid, Q=Q, R=R, alpha=inp.alpha, observer=observer,
@@ -438,8 +448,9 @@ def report(
         max_observer_gain=max_observer_gain, depth=depth, search=search, rate_bound=rate_bound,
         progress=lambda fraction, stage: step(0.8 * fraction, stage),
         uncertain=uncertain, nominal=nominal, w_max=w_max, splits=splits,
+        **bulk, stream=stream,
     )  # fmt: skip
-    r = _simulate(s, inp)
+    r = _simulate(s, inp, bulk)
     step(0.9, "simulated")
     sec = None
     if h is not None:

@@ -64,7 +64,9 @@ class RobustCertificate:
     grid interval (over the whole box); ``boxes`` one per sub-box (over the whole range).
     ``state_bound`` and ``error_bound`` (limsup ||x||, ||e||) hold under ||w|| <= w_max and
     ||dw/dt|| <= alpha together (``options``): an off-nominal car's mismatch feeds w itself into
-    the loop.
+    the loop. A certificate whose cells were streamed to a file (``cells_file``, written by
+    :mod:`qfi_opt.distributed`) holds no ``cells``: its figures come from ``intervals``, which
+    summarise every cell.
     """
 
     parameter: str
@@ -74,23 +76,33 @@ class RobustCertificate:
     intervals: tuple[BoxCertificate, ...]
     boxes: tuple[BoxCertificate, ...]
     notes: tuple[str, ...] = ()
+    cells_file: str = ""
+
+    @property
+    def _regions(self) -> tuple[BoxCertificate, ...]:
+        """The cells, or (streamed) the intervals' summaries of them."""
+        return self.cells if self.cells or not self.cells_file else self.intervals
+
+    @property
+    def cell_count(self) -> int:
+        return sum(c.cells for c in self.intervals)
 
     @property
     def certified(self) -> bool:
-        return all(c.verified for c in self.cells)
+        return all(c.verified for c in self._regions) and all(c.verified for c in self.intervals)
 
     @property
     def state_bound(self) -> float:
-        return max(c.state_bound for c in self.cells) if self.certified else math.inf
+        return max(c.state_bound for c in self._regions) if self.certified else math.inf
 
     @property
     def error_bound(self) -> float:
-        return max(c.error_bound for c in self.cells) if self.certified else math.inf
+        return max(c.error_bound for c in self._regions) if self.certified else math.inf
 
     @property
     def counterexample(self) -> BoxCertificate | None:
         """The first cell with a destabilising car, if any."""
-        return next((c for c in self.cells if c.status == COUNTEREXAMPLE), None)
+        return next((c for c in self._regions if c.status == COUNTEREXAMPLE), None)
 
     def box_text(self, units: dict[str, str] | None = None) -> str:
         """The box in words: "m in [1300, 1800] kg, kf in [51200, 70400] N/rad"."""
@@ -119,11 +131,14 @@ class RobustCertificate:
 
     def why_not(self) -> str:
         """Why the box is not certified ("" when it is)."""
-        bad = [c for c in self.cells if not c.verified]
+        regions = self._regions
+        bad = [c for c in regions if not c.verified]
         if not bad:
             return ""
         first = self.counterexample or bad[0]
-        more = f" ({len(bad)} of {len(self.cells)} cells fail)" if len(bad) > 1 else ""
+        more = f" ({len(bad)} of {len(regions)} cells fail)" if len(bad) > 1 else ""
+        if regions is not self.cells:
+            more = f" (every cell's result is in {self.cells_file})"
         return self.describe(first) + more
 
     def as_dict(self) -> dict[str, Any]:
@@ -149,6 +164,11 @@ class RobustCertificate:
             "intervals": [c.as_dict(p, names) for c in self.intervals],
             "boxes": [c.as_dict(p, names) for c in self.boxes],
             "cells": [c.as_dict(p, names) for c in self.cells],
+            **(
+                {"cells_file": self.cells_file, "cell_count": self.cell_count}
+                if self.cells_file
+                else {}
+            ),
         }
 
 

@@ -120,6 +120,21 @@ def _check_robust(
     return check_uncertain(plant, parameter, uncertain, nominal, splits)
 
 
+def _check_bulk(client: Any, chunk: int | None, stream: Any, box: Any) -> Any:
+    """None (the cells certified here, as one batch), or what certifies them in chunks, on a
+    cluster and/or streamed (:mod:`qfi_opt.distributed`); the options checked before work."""
+    if client is None and chunk is None and stream is None:
+        return None
+    from ..distributed import certify_box, check_bulk
+
+    target = check_bulk(client, chunk, stream)
+    if target is not None and box is None:
+        raise InputError(
+            f"{option('stream')} writes the uncertain cars' cells; give {option('uncertain')}"
+        )
+    return lambda problem, box: certify_box(problem, box, client=client, chunk=chunk, stream=target)
+
+
 def _weights(plant: SymbolicPlant, Q: ArrayLike | None, R: ArrayLike | None) -> tuple[Array, Array]:
     """The LQR weights given, or the model's."""
     Q = plant.weights.get("Q") if Q is None else Q
@@ -228,6 +243,9 @@ def schedule(
     nominal: Mapping[str, float] | None = None,
     w_max: float | None = None,
     splits: Mapping[str, int] | None = None,
+    client: Any = None,
+    chunk: int | None = None,
+    stream: Any = None,
 ) -> Schedule:
     """Design and certify the QFI law at every grid point of ``parameter`` and between them.
 
@@ -280,11 +298,21 @@ def schedule(
         Bound on ||w||: the robust state and error bounds need it together with ``alpha``.
     splits : mapping NAME -> int, optional
         Cut each uncertain range into that many parts up front (the per-box results).
+    client : dask.distributed.Client, optional
+        Certify the uncertain cars' cells on the cluster's workers, ``chunk`` cells per task
+        (:mod:`qfi_opt.distributed`); the results are those without a client, to the last bit.
+    chunk : int, optional
+        Cells per chunk (with or without a client).
+    stream : str, Path or qfi_opt.distributed.Stream, optional
+        Write the cells to this Parquet file as their chunks finish (one row per grid interval
+        x sub-box) and keep only their summaries (``Schedule.uncertain.cells`` is empty); for
+        grids too large to hold. Needs ``uncertain``.
     """
     g = _check_grid(plant, parameter, grid)
     opts = _Options(K_method, state_decay, observer_decay, max_observer_gain)
     _check_options(observer, alpha, rate_bound, depth, opts)
     box = _check_robust(plant, parameter, uncertain, nominal, w_max, splits)
+    bulk = _check_bulk(client, chunk, stream, box)
     if box is not None:  # the gains are designed at the nominal car
         plant = plant.with_values(**box.nominal_values)
     Qm, Rm = _weights(plant, Q, R)
@@ -310,9 +338,8 @@ def schedule(
     if box is not None:
         options = RobustOptions(alpha=alpha, w_max=w_max, depth=depth)
         gains, lyap = (K, L), (pts.closed_loop.P, pts.observer.P)
-        robust = robust_certificate(
-            robust_problem(plant, parameter, g, gains, lyap, box, options), box
-        )
+        problem = robust_problem(plant, parameter, g, gains, lyap, box, options)
+        robust = robust_certificate(problem, box) if bulk is None else bulk(problem, box)
         report(1.0, "uncertain cars certified")
     return Schedule(
         model=plant,

@@ -1,0 +1,273 @@
+"""Scale-out on a real Dask LocalCluster (2 worker processes; no mocks): the results with a
+cluster equal those without one to the last bit; streaming of the cells to Parquet."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import qfi_opt
+from qfi_opt import distributed
+from qfi_opt.errors import InputError
+from qfi_opt.robust import make_cells
+
+dd = pytest.importorskip("dask.distributed")
+pq = pytest.importorskip("pyarrow.parquet")
+
+MODEL = "four_wheel_steering"
+GRID = np.linspace(10.0, 40.0, 3)
+#: A small box, cut in two up front: 2 intervals x 2 sub-boxes = 4 cells.
+UNCERTAIN = {"m": (1400.0, 1600.0)}
+SPLITS = {"m": 2}
+#: Few bisections keep the cells cheap; the proofs are the same code at any depth.
+DEPTH = 2
+
+
+@pytest.fixture(scope="module")
+def client():
+    with (
+        dd.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+        ) as lc,
+        dd.Client(lc) as c,
+    ):
+        yield c
+
+
+@pytest.fixture(scope="module")
+def model():
+    return qfi_opt.load_model(MODEL)
+
+
+def _robust(model, **kw):
+    return qfi_opt.schedule(
+        model, "v", GRID, alpha=0.1, uncertain=UNCERTAIN, w_max=1e-3, splits=SPLITS,
+        depth=DEPTH, **kw,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def robust_here(model):
+    return _robust(model)
+
+
+def _bits(x):
+    """A canonical form to the last bit: floats by their hex form (nan, -0.0 told apart), arrays
+    by dtype, shape and bytes, dataclasses and containers element by element."""
+    if isinstance(x, float):
+        return x.hex()
+    if isinstance(x, np.ndarray):
+        return (x.dtype.str, x.shape, np.ascontiguousarray(x).tobytes())
+    if dataclasses.is_dataclass(x):
+        return (type(x).__name__, *(_bits(getattr(x, f.name)) for f in dataclasses.fields(x)))
+    if isinstance(x, list | tuple):
+        return tuple(_bits(y) for y in x)
+    if isinstance(x, dict):
+        return tuple((k, _bits(v)) for k, v in sorted(x.items()))
+    return x
+
+
+def _same(a, b) -> bool:
+    """Equal to the last bit."""
+    return _bits(a) == _bits(b)
+
+
+def _schedule_arrays(s) -> dict[str, np.ndarray]:
+    return {k: getattr(s, k) for k in ("K", "Kw", "L", "M", "beta", "error_gain", "state_gain")}
+
+
+def test_schedule_on_a_cluster_equals_in_process(model, client):
+    here = qfi_opt.schedule(model, "v", GRID, alpha=0.1)
+    there = qfi_opt.schedule(model, "v", GRID, alpha=0.1, client=client)
+    for key, arr in _schedule_arrays(here).items():
+        np.testing.assert_array_equal(getattr(there, key), arr, err_msg=key)
+    assert [c.as_dict() for c in there.intervals] == [c.as_dict() for c in here.intervals]
+
+
+def test_uncertain_schedule_on_a_cluster_equals_in_process(model, client, robust_here):
+    """Every cell, interval and sub-box summary is the same to the last bit, with one cell per
+    chunk on two workers (so the cells really are spread)."""
+    with dd.get_task_stream(client) as ts:
+        there = _robust(model, client=client, chunk=1)
+    workers = {t["worker"] for t in ts.data if "certify_span" in t["key"]}
+    assert len(workers) == 2, workers
+    a, b = robust_here.uncertain, there.uncertain
+    assert len(a.cells) == (GRID.size - 1) * 2
+    assert _same(a.cells, b.cells)
+    assert _same(a.intervals, b.intervals)
+    assert _same(a.boxes, b.boxes)
+    assert json.dumps(a.as_dict(), sort_keys=True) == json.dumps(b.as_dict(), sort_keys=True)
+    for key, arr in _schedule_arrays(robust_here).items():
+        np.testing.assert_array_equal(getattr(there, key), arr, err_msg=key)
+
+
+def test_cell_slice_is_make_cells(robust_here):
+    """The cells a worker builds from indices are those of make_cells, in order."""
+    box = robust_here.uncertain.box
+    box = type(box)(box.names, box.lo, box.hi, box.nominal, (3,))
+    grid = np.linspace(5.0, 60.0, 5)
+    full = make_cells(grid, box)
+    parts = [
+        c
+        for a, b in distributed.spans(len(full), 5)
+        for c in distributed.cell_slice(grid, box, a, b)
+    ]
+    assert _same(full, parts)
+
+
+def test_simulate_batch_on_a_cluster_equals_in_process(model, client):
+    s = qfi_opt.schedule(model, "v", GRID, alpha=0.1)
+    v = np.linspace(10.0, 40.0, 7)
+    kw = {
+        "v": v,
+        "x0": np.zeros(2),
+        "w": "crosswind:vw=10,gust=2,t0=0.5",
+        "t_final": 2.0,
+        "dt": 0.05,
+    }
+    here = qfi_opt.simulate_batch(s, **kw)
+    there = qfi_opt.simulate_batch(s, **kw, client=client, chunk=3)
+    for key in ("t", "v", "x", "w", "w_hat", "e", "u"):
+        np.testing.assert_array_equal(getattr(there, key), getattr(here, key), err_msg=key)
+    assert there.method == here.method and len(there.disturbances) == v.size
+    # the integrator path too (one speed a chunk), and per-speed initial states
+    x0 = np.outer(np.arange(1, 4), [1e-3, -1e-3])
+    kw = {"v": v[:3], "x0": x0, "w": 0.01, "t_final": 1.0, "dt": 0.1, "method": "integrator"}
+    here = qfi_opt.simulate_batch(s, **kw)
+    there = qfi_opt.simulate_batch(s, **kw, client=client, chunk=1)
+    np.testing.assert_array_equal(there.x, here.x)
+    np.testing.assert_array_equal(there.u, here.u)
+
+
+def test_stream_writes_every_cell_in_row_groups(model, robust_here, tmp_path: Path):
+    """Streamed in chunks of one cell: one row group per chunk, the rows equal the in-memory
+    cells, the summaries and the verdict equal those held in memory, no temporary file left."""
+    path = tmp_path / "cells.parquet"
+    s = _robust(model, chunk=1, stream=path)
+    rob, ref = s.uncertain, robust_here.uncertain
+    assert rob.cells == () and rob.cells_file == str(path)
+    assert rob.cell_count == len(ref.cells)
+    assert _same(rob.intervals, ref.intervals) and _same(rob.boxes, ref.boxes)
+    assert (rob.certified, rob.state_bound, rob.error_bound) == (
+        ref.certified, ref.state_bound, ref.error_bound
+    )  # fmt: skip
+    first = ref.counterexample or next(c for c in ref.cells if not c.verified)
+    assert rob.why_not() == f"{ref.describe(first)} (every cell's result is in {path})"
+    f = pq.ParquetFile(path)
+    assert f.metadata.num_row_groups == len(ref.cells)
+    assert all(f.metadata.row_group(k).num_rows == 1 for k in range(f.metadata.num_row_groups))
+    t = f.read().to_pydict()
+    assert t["cell"] == list(range(len(ref.cells)))
+    for k, c in enumerate(ref.cells):
+        assert (t["v_lo"][k], t["v_hi"][k], t["m_lo"][k], t["m_hi"][k]) == (
+            c.v_lo, c.v_hi, c.lo[0], c.hi[0]
+        )  # fmt: skip
+        assert t["status"][k] == c.status and t["verified"][k] == c.verified
+        for col, val in (("sigma", c.beta), ("M", c.M), ("state_bound", c.state_bound)):
+            assert t[col][k] == val or (math.isnan(t[col][k]) and math.isnan(val))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cells.parquet"]
+    d = rob.as_dict()
+    assert d["cells"] == [] and d["cell_count"] == len(ref.cells)
+
+
+def test_stream_writes_each_chunk_before_the_next_is_taken(robust_here, tmp_path: Path):
+    """Rows arrive incrementally: when the writer takes chunk k, chunks 0..k-1 are already in
+    the temporary file (it has grown at every step), and the target appears only at the end.
+    The chunks come from a generator, so the client holds one chunk at a time."""
+    from qfi_opt._stream import streamed_certificate
+    from qfi_opt.robust import RobustOptions, robust_problem
+
+    s, ref = robust_here, robust_here.uncertain
+    lyap = (s.points.closed_loop.P, s.points.observer.P)
+    options = RobustOptions(alpha=0.1, w_max=1e-3, depth=DEPTH)
+    problem = robust_problem(s.model, "v", s.grid, (s.K, s.L), lyap, ref.box, options)
+    path = tmp_path / "cells.parquet"
+    sizes: list[int] = []
+
+    def chunks():
+        for c in ref.cells:
+            tmp = list(tmp_path.glob(".cells.parquet.*.tmp"))
+            assert len(tmp) == 1 and not path.exists()
+            sizes.append(tmp[0].stat().st_size)
+            yield [c]
+
+    rob = streamed_certificate(problem, ref.box, chunks(), distributed.Stream(path))
+    assert len(sizes) == len(ref.cells)
+    assert all(b > a for a, b in itertools.pairwise(sizes)), sizes
+    assert pq.ParquetFile(path).metadata.num_row_groups == len(ref.cells)
+    assert _same(rob.intervals, ref.intervals)
+
+
+def test_stream_refuses_an_existing_file_and_needs_uncertain(model, tmp_path: Path):
+    path = tmp_path / "cells.parquet"
+    path.write_text("mine")
+    with pytest.raises(InputError, match="already exists"):
+        _robust(model, stream=path)
+    assert path.read_text() == "mine"
+    with pytest.raises(InputError, match="give uncertain"):
+        qfi_opt.schedule(model, "v", GRID, stream=tmp_path / "new.parquet")
+    with pytest.raises(InputError, match=r"\.parquet"):
+        _robust(model, stream=tmp_path / "cells.csv")
+    with pytest.raises(InputError, match="chunk must be a positive whole number"):
+        _robust(model, chunk=0)
+    with pytest.raises(InputError, match=r"dask\.distributed\.Client"):
+        qfi_opt.schedule(model, "v", GRID, client="tcp://127.0.0.1:1")
+
+
+def test_bad_address_is_an_input_error():
+    with pytest.raises(InputError, match="cannot reach the Dask scheduler"):
+        with distributed.cluster("tcp://127.0.0.1:9"):
+            pass
+    with pytest.raises(InputError, match="local:N needs N >= 1"):
+        with distributed.cluster("local:0"):
+            pass
+
+
+def _sweep_args(out: Path) -> list[str]:
+    return [
+        "sweep", MODEL, "--speeds", f"{GRID[0]:g}:{GRID[-1]:g}:{GRID.size}", "--alpha", "0.1",
+        "--uncertain", "m=1400:1600", "--splits", "m=2", "--w-max", "1e-3",
+        "--depth", str(DEPTH), "--out", str(out),
+    ]  # fmt: skip
+
+
+def test_cli_sweep_on_a_local_cluster(robust_here, tmp_path: Path, capsys):
+    """--dask local:2 starts (and closes) a LocalCluster of two processes: sweep.json's robust
+    certificate is exactly the in-process one; --stream writes the cells beside it."""
+    from qfi_opt.cli import main
+    from qfi_opt.output import jsonable
+
+    out, cells = tmp_path / "sweep", tmp_path / "cells.parquet"
+    args = [*_sweep_args(out), "--dask", "local:2", "--chunk", "1", "--stream", str(cells)]
+    assert main(args) == (0 if robust_here.certified else 1)
+    data = json.loads((out / "sweep.json").read_text())
+    ref = jsonable(robust_here.uncertain.as_dict())
+    got = data["uncertain"]
+    assert got["cells"] == [] and got["cells_file"] == str(cells)
+    for key in ("intervals", "boxes", "certified", "state_bound", "error_bound"):
+        assert got[key] == ref[key], key
+    assert pq.ParquetFile(cells).metadata.num_rows == len(robust_here.uncertain.cells)
+    capsys.readouterr()
+    # the stream file is never overwritten without --force (refused before any work)
+    assert main([*_sweep_args(tmp_path / "again"), "--stream", str(cells)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("qfi-opt: error: --stream") and "pass --force" in err
+    assert not (tmp_path / "again").exists()
+
+
+def test_cli_bad_address_is_one_line_and_exit_2(tmp_path: Path, capsys):
+    from qfi_opt.cli import main
+
+    out = tmp_path / "sweep"
+    assert main([*_sweep_args(out), "--dask", "tcp://127.0.0.1:9"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("qfi-opt: error: cannot reach the Dask scheduler at 'tcp://127.0.0.1:9'")
+    assert err.count("\n") == 1 and not out.exists()
+    assert main([*_sweep_args(out), "--dask", "local:x"]) == 2
+    assert "local:N needs N >= 1" in capsys.readouterr().err
