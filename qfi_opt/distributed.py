@@ -280,10 +280,12 @@ class _Portable:
                 "model has neither (load it with load_model(NAME_OR_FILE))"
             )
         values = tuple((k, float(v)) for k, v in s.model.values.items())
-        return _Portable(replace(s, model=None), s.model.source, s.model.source_sha256, values)
+        bare = replace(s, model=None)  # type: ignore[arg-type]
+        return _Portable(bare, s.model.source, s.model.source_sha256, values)
 
     def restore(self) -> Schedule:
-        return replace(self.schedule, model=_model(self.source, self.sha256, self.values))  # type: ignore[no-any-return]
+        s: Schedule = replace(self.schedule, model=_model(self.source, self.sha256, self.values))
+        return s
 
 
 def _simulate_span(portable: _Portable, kwargs: dict[str, Any]) -> BatchTrajectory:
@@ -326,13 +328,16 @@ def simulate_batch(
     jobs = ((portable, _split_kwargs(kwargs, v, a, b)) for a, b in spans(v.size, size))
     parts = list(_ordered(client, _simulate_span, jobs))
     first = parts[0]
+    stacked = {
+        k: np.concatenate([getattr(p, k) for p in parts])
+        for k in ("v", "x", "w", "w_hat", "e", "u")
+    }
     return BatchTrajectory(
-        first.t,
-        *(np.concatenate([getattr(p, k) for p in parts]) for k in ("v", "x", "w", "w_hat", "e")),
-        np.concatenate([p.u for p in parts]),
-        first.compensate,
-        first.method,
-        tuple(d for p in parts for d in p.disturbances),
+        t=first.t,
+        compensate=first.compensate,
+        method=first.method,
+        disturbances=tuple(d for p in parts for d in p.disturbances),
+        **stacked,
     )
 
 
