@@ -271,3 +271,18 @@ def test_cli_bad_address_is_one_line_and_exit_2(tmp_path: Path, capsys):
     assert err.count("\n") == 1 and not out.exists()
     assert main([*_sweep_args(out), "--dask", "local:x"]) == 2
     assert "local:N needs N >= 1" in capsys.readouterr().err
+
+
+def test_report_on_a_cluster_equals_in_process(model, client, tmp_path: Path):
+    """The report's schedule and its simulations at every grid speed (two speeds a chunk on the
+    workers): certificate.json is the same apart from its metadata."""
+    kw = {"alpha": 0.1, "t_final": 1.0, "dt": 0.05}
+    here = qfi_opt.report(MODEL, GRID, out=tmp_path / "here", **kw)
+    there = qfi_opt.report(MODEL, GRID, out=tmp_path / "there", client=client, chunk=2, **kw)
+    a, b = (
+        json.loads((r / "certificate.json").read_text())
+        for r in (tmp_path / "here", tmp_path / "there")
+    )
+    a.pop("metadata"), b.pop("metadata")
+    assert a == b
+    assert here.verdict == there.verdict
