@@ -49,7 +49,7 @@ import numpy as np
 import qfi_opt
 from qfi_opt import distributed
 from qfi_opt.robust import RobustOptions, check_uncertain, robust_problem
-from qfi_opt.robust.closed_loop import _functions, functions
+from qfi_opt.robust.closed_loop import _functions
 
 BOX = {"m": (1300.0, 1800.0), "kf": (51200.0, 70400.0)}
 
@@ -87,16 +87,12 @@ def _run(problem: Any, box: Any, client: Any, chunk: int, out: Path) -> tuple[An
 
 
 def _in_process(problem: Any, box: Any, chunk: int, out: Path) -> dict[str, Any]:
-    _functions.cache_clear()
-    t0 = time.perf_counter()
-    functions(problem)  # the warm-up a fresh worker pays once: the model's functions built
-    warm = time.perf_counter() - t0
-    _functions.cache_clear()  # built afresh in the timed run, as on a fresh worker
+    _functions.cache_clear()  # the model's functions built afresh, as on a fresh worker
     reset_peak_rss()
     base = proc_status_mib("VmRSS")["VmRSS"]
     rob, wall, cpu = _run(problem, box, None, chunk, out)
     peak = proc_status_mib("VmHWM")["VmHWM"]
-    return {"rob": rob, "wall": wall, "cpu": cpu, "peak": peak, "base": base, "warm": warm}
+    return {"rob": rob, "wall": wall, "cpu": cpu, "peak": peak, "base": base}
 
 
 def _on_cluster(problem: Any, box: Any, args: argparse.Namespace, out: Path) -> dict[str, Any]:
@@ -109,12 +105,14 @@ def _on_cluster(problem: Any, box: Any, args: argparse.Namespace, out: Path) -> 
         dd.Client(lc) as client,
     ):
         client.run(_worker_reset)
+        cpu0 = client.run(time.process_time)
         reset_peak_rss()
         base = proc_status_mib("VmRSS")["VmRSS"]
         with dd.get_task_stream(client) as ts:
             rob, wall, cpu = _run(problem, box, client, args.chunk, out)
         peak = proc_status_mib("VmHWM")["VmHWM"]
         workers = client.run(_worker_peak)
+        cpu1 = client.run(time.process_time)
     compute = sum(
         s["stop"] - s["start"]
         for t in ts.data
@@ -125,7 +123,30 @@ def _on_cluster(problem: Any, box: Any, args: argparse.Namespace, out: Path) -> 
     return {
         "rob": rob, "wall": wall, "cpu": cpu, "peak": peak, "base": base,
         "workers": sorted(workers.values()), "compute": compute,
+        "worker_cpu": sum(cpu1[w] - cpu0[w] for w in cpu1),
     }  # fmt: skip
+
+
+def _client_share(rob: Any, problem: Any, box: Any, chunk: int, out: Path) -> tuple[float, float]:
+    """The client's own cost per cell, apart from any certification: 10^5 rows (copies of one
+    summary) folded and streamed in chunks; (CPU s per cell, peak RSS MiB above the start)."""
+    from dataclasses import replace
+
+    from qfi_opt._stream import streamed_certificate
+
+    big = replace(box, splits=(100, 100))
+    grid = np.linspace(problem.grid[0], problem.grid[-1], 11)
+    cells = 10 * 100 * 100
+    row = rob.intervals[0]
+    parts = ([row] * (min(a + chunk, cells) - a) for a in range(0, cells, chunk))
+    reset_peak_rss()
+    base = proc_status_mib("VmRSS")["VmRSS"]
+    c0 = time.process_time()
+    streamed_certificate(
+        replace(problem, grid=grid), big, parts, distributed.Stream(out / "big.parquet")
+    )
+    cpu = (time.process_time() - c0) / cells
+    return cpu, proc_status_mib("VmHWM")["VmHWM"] - base
 
 
 def _same(a: Any, b: Any) -> bool:
@@ -154,26 +175,32 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         here = _in_process(problem, box, args.chunk, Path(tmp))
         there = _on_cluster(problem, box, args, Path(tmp))
+        share, mem = _client_share(here["rob"], problem, box, args.chunk, Path(tmp))
     print(f"identical certificates: {_same(here['rob'], there['rob'])}; "
           f"certified {here['rob'].certified}")  # fmt: skip
-    per_cell = there["compute"] / cells
-    client_cell = there["cpu"] / cells
-    print(f"(a) in-process: {here['wall']:.1f} s ({here['wall'] / cells * 1e3:.1f} ms/cell), "
-          f"peak RSS {here['peak']:.0f} MiB (from {here['base']:.0f} MiB); of which warm-up "
-          f"(the model's functions built) {here['warm']:.1f} s")  # fmt: skip
-    print(f"(b) LocalCluster x {args.workers}: {there['wall']:.1f} s "
-          f"({there['wall'] / cells * 1e3:.1f} ms/cell); speed-up {here['wall'] / there['wall']:.2f}; "
-          f"client peak RSS {there['peak']:.0f} MiB (from {there['base']:.0f} MiB), workers "
-          f"{', '.join(f'{w:.0f}' for w in there['workers'])} MiB")  # fmt: skip
+    wall_cell = there["compute"] / cells
+    cpu_cell = there["worker_cpu"] / cells
+    print(f"(a) in-process: {here['wall']:.1f} s ({here['wall'] / cells * 1e3:.0f} ms/cell), "
+          f"peak RSS {here['peak']:.0f} MiB (from {here['base']:.0f} MiB)")  # fmt: skip
     print(
-        f"    worker compute {per_cell * 1e3:.1f} ms/cell, client CPU {client_cell * 1e3:.2f} ms/cell"
+        f"(b) LocalCluster x {args.workers}: {there['wall']:.1f} s "
+        f"({there['wall'] / cells * 1e3:.0f} ms/cell); (a) / (b) = "
+        f"{here['wall'] / there['wall']:.2f}; client peak RSS {there['peak']:.0f} MiB (from "
+        f"{there['base']:.0f} MiB), workers {', '.join(f'{w:.0f}' for w in there['workers'])} MiB"
     )
-    for W in (2, 16, 128, 1024):
-        t5 = 1e5 * per_cell / W
-        print(f"    projected on {W} workers: 10^5 cells {t5:.0f} s, 10^6 cells {10 * t5:.0f} s "
-              f"(+ warm-up), {per_cell * 1e3 / W:.3f} ms/cell")  # fmt: skip
-    if client_cell > 0:
-        print(f"    the client's share is the limit at about {per_cell / client_cell:.0f} workers")
+    print(
+        f"    per cell on a worker: {wall_cell * 1e3:.0f} ms wall in its tasks, "
+        f"{cpu_cell * 1e3:.0f} ms CPU"
+    )
+    print(
+        f"client share (10^5 rows folded and streamed, chunk {args.chunk}): "
+        f"{share * 1e3:.3f} ms CPU/cell, peak RSS +{mem:.0f} MiB"
+    )
+    for W in (16, 128, 1024):
+        t5 = 1e5 * cpu_cell / W
+        print(f"    projected on {W} dedicated cores: 10^5 cells {t5:.0f} s, 10^6 cells "
+              f"{10 * t5:.0f} s (+ one warm-up per worker)")  # fmt: skip
+    print(f"    the client (one core) keeps up with about {cpu_cell / share:.0f} workers")
 
 
 if __name__ == "__main__":
