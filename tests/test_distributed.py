@@ -274,15 +274,28 @@ def test_cli_bad_address_is_one_line_and_exit_2(tmp_path: Path, capsys):
 
 
 def test_report_on_a_cluster_equals_in_process(model, client, tmp_path: Path):
-    """The report's schedule and its simulations at every grid speed (two speeds a chunk on the
-    workers): certificate.json is the same apart from its metadata."""
-    kw = {"alpha": 0.1, "t_final": 1.0, "dt": 0.05}
+    """The report's schedule over uncertain cars, its cells on the workers and streamed, and its
+    simulations at every grid speed (two speeds a chunk): certificate.json is the in-process
+    one apart from its metadata and the cells, which are in the Parquet file instead."""
+    kw = {"alpha": 0.1, "t_final": 1.0, "dt": 0.05, "uncertain": UNCERTAIN, "splits": SPLITS,
+          "w_max": 1e-3, "depth": DEPTH}  # fmt: skip
+    cells = tmp_path / "cells.parquet"
     here = qfi_opt.report(MODEL, GRID, out=tmp_path / "here", **kw)
-    there = qfi_opt.report(MODEL, GRID, out=tmp_path / "there", client=client, chunk=2, **kw)
-    a, b = (
-        json.loads((r / "certificate.json").read_text())
-        for r in (tmp_path / "here", tmp_path / "there")
+    there = qfi_opt.report(
+        MODEL, GRID, out=tmp_path / "there", client=client, chunk=2, stream=cells, **kw
     )
+    a, b = (json.loads((tmp_path / r / "certificate.json").read_text()) for r in ("here", "there"))
     a.pop("metadata"), b.pop("metadata")
+    ua, ub = a.pop("uncertain"), b.pop("uncertain")
+    va, vb = a.pop("verdict"), b.pop("verdict")
     assert a == b
+    assert va.keys() == vb.keys()
+    for key, val in va.items():  # the reason names the cells' file where it lists a failure
+        assert vb[key] == val or (isinstance(val, str) and vb[key].startswith(val[:60])), key
+    assert ub.pop("cells") == [] and ub.pop("cells_file") == str(cells)
+    assert ub.pop("cell_count") == len(ua.pop("cells")) == pq.ParquetFile(cells).metadata.num_rows
+    assert ub.pop("why_not").startswith(ua.pop("why_not"))
+    assert ua == ub
     assert here.verdict == there.verdict
+    html = (tmp_path / "there" / "report.html").read_text()
+    assert f"every cell's row in {cells}" in html
