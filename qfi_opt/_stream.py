@@ -21,6 +21,11 @@ from .robust.certificate import _notes, summarise
 
 __all__ = ["columns", "streamed_certificate"]
 
+#: Fewest rows per row group: chunks are gathered until they have this many (Parquet keeps
+#: every row group's metadata in memory until the footer is written, so row groups of a few
+#: rows would make the client's memory grow with the grid after all).
+ROW_GROUP = 4096
+
 
 @dataclass
 class _Fold:
@@ -106,10 +111,12 @@ def streamed_certificate(
     box: UncertainBox,
     parts: Iterable[Sequence[BoxCertificate]],
     stream: Any,
+    *,
+    row_group: int = ROW_GROUP,
 ) -> RobustCertificate:
-    """Write each chunk of results (``parts``, in cell order) as a row group of
-    ``stream.path`` (atomically: a temporary file renamed when every chunk is in) and return
-    the certificate of its summaries (no ``cells``; ``cells_file`` the path)."""
+    """Write the chunks of results (``parts``, in cell order) to ``stream.path``, a row group
+    as soon as ``row_group`` rows are in (atomically: a temporary file renamed when every chunk
+    is in), and return the certificate of their summaries (no ``cells``; ``cells_file``)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -124,18 +131,23 @@ def streamed_certificate(
     tmp = temporary_beside(stream.path)
     writer = None
     try:
-        start = 0
+        start, held = 0, []
         for part in parts:
             table = pa.table(_table(part, start, nb, names), names=names_out)
             if writer is None:
                 schema = table.schema.with_metadata({"qfi_opt": json.dumps(meta)})
                 writer = pq.ParquetWriter(tmp, schema)
-            writer.write_table(table.replace_schema_metadata(schema.metadata))
+            held.append(table.replace_schema_metadata(schema.metadata))
+            if sum(t.num_rows for t in held) >= row_group:
+                writer.write_table(pa.concat_tables(held), row_group_size=2**40)
+                held = []
             for k, r in enumerate(part, start):
                 intervals[k // nb].add(r)
                 boxes[k % nb].add(r)
             start += len(part)
         if writer is not None:
+            if held:
+                writer.write_table(pa.concat_tables(held), row_group_size=2**40)
             writer.close()
         os.replace(tmp, stream.path)
     except BaseException:

@@ -19,7 +19,7 @@ over the grid, whose arithmetic would change if the grid were cut) runs on the c
 without a cluster.
 
 **Streaming.** With ``stream=`` (a path or a :class:`Stream`), the cells' rows go to a Parquet
-file, one row group per chunk, as the chunks finish (in order); the client keeps only the
+file as the chunks finish (in order; row groups of at least ``_stream.ROW_GROUP`` rows); the client keeps only the
 summaries (per grid interval and per sub-box), so its memory is bounded by the chunk size times
 the chunks in flight (:data:`IN_FLIGHT` per worker), not by the grid. The file is written to a
 temporary name beside the target and renamed when complete: an interrupted run leaves nothing.

@@ -7,6 +7,7 @@ import dataclasses
 import itertools
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -146,7 +147,7 @@ def test_simulate_batch_on_a_cluster_equals_in_process(model, client):
 
 
 def test_stream_writes_every_cell_in_row_groups(model, robust_here, tmp_path: Path):
-    """Streamed in chunks of one cell: one row group per chunk, the rows equal the in-memory
+    """Streamed in chunks of one cell: the rows equal the in-memory
     cells, the summaries and the verdict equal those held in memory, no temporary file left."""
     path = tmp_path / "cells.parquet"
     s = _robust(model, chunk=1, stream=path)
@@ -160,8 +161,8 @@ def test_stream_writes_every_cell_in_row_groups(model, robust_here, tmp_path: Pa
     first = ref.counterexample or next(c for c in ref.cells if not c.verified)
     assert rob.why_not() == f"{ref.describe(first)} (every cell's result is in {path})"
     f = pq.ParquetFile(path)
-    assert f.metadata.num_row_groups == len(ref.cells)
-    assert all(f.metadata.row_group(k).num_rows == 1 for k in range(f.metadata.num_row_groups))
+    assert f.metadata.num_row_groups == 1  # chunks gathered into row groups of ROW_GROUP rows
+    assert f.metadata.num_rows == len(ref.cells)
     t = f.read().to_pydict()
     assert t["cell"] == list(range(len(ref.cells)))
     for k, c in enumerate(ref.cells):
@@ -197,7 +198,7 @@ def test_stream_writes_each_chunk_before_the_next_is_taken(robust_here, tmp_path
             sizes.append(tmp[0].stat().st_size)
             yield [c]
 
-    rob = streamed_certificate(problem, ref.box, chunks(), distributed.Stream(path))
+    rob = streamed_certificate(problem, ref.box, chunks(), distributed.Stream(path), row_group=1)
     assert len(sizes) == len(ref.cells)
     assert all(b > a for a, b in itertools.pairwise(sizes)), sizes
     assert pq.ParquetFile(path).metadata.num_row_groups == len(ref.cells)
@@ -294,7 +295,8 @@ def test_report_on_a_cluster_equals_in_process(model, client, tmp_path: Path):
         assert vb[key] == val or (isinstance(val, str) and vb[key].startswith(val[:60])), key
     assert ub.pop("cells") == [] and ub.pop("cells_file") == str(cells)
     assert ub.pop("cell_count") == len(ua.pop("cells")) == pq.ParquetFile(cells).metadata.num_rows
-    assert ub.pop("why_not").startswith(ua.pop("why_not"))
+    why = re.sub(r" \(\d+ of \d+ cells fail\)$", "", ua.pop("why_not"))
+    assert ub.pop("why_not") == f"{why} (every cell's result is in {cells})"
     assert ua == ub
     assert here.verdict == there.verdict
     html = (tmp_path / "there" / "report.html").read_text()
