@@ -210,6 +210,36 @@ def _add_robust_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_bulk_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("scale-out and streaming (qfi_opt.distributed)")
+    g.add_argument(
+        "--dask",
+        metavar="ADDRESS",
+        help="run the bulk work on a Dask cluster: a scheduler's address (tcp://HOST:8786) or "
+        "local:N (a LocalCluster of N worker processes, closed at the end)",
+    )
+    g.add_argument("--chunk", type=int, metavar="N", help="cells (speeds for simulations) per task")
+    g.add_argument(
+        "--stream",
+        metavar="FILE.parquet",
+        help="write every uncertain cell (speed interval x sub-box) to this Parquet file as the "
+        "chunks finish; the summaries stay in the JSON (replaced only with --force)",
+    )
+
+
+def _bulk(args: argparse.Namespace) -> dict[str, Any]:
+    """``chunk`` and ``stream`` of the bulk entry points (only those given); ``client`` is
+    added inside ``qfi_opt.distributed.cluster(args.dask)``."""
+    from .distributed import Stream
+
+    out: dict[str, Any] = {}
+    if args.chunk is not None:
+        out["chunk"] = args.chunk
+    if args.stream is not None:
+        out["stream"] = Stream.of(Stream(Path(args.stream), force=args.force))
+    return out
+
+
 def _add_sign_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--sign",
@@ -744,7 +774,10 @@ def _check_simulation_size(
     )
 
 
-def _schedule_for_sweep(args: argparse.Namespace, model: Any, speeds: Any, progress: Any) -> Any:
+def _schedule_for_sweep(
+    args: argparse.Namespace, model: Any, speeds: Any, progress: Any, bulk: dict[str, Any]
+) -> Any:
+    """The sweep's schedule; ``bulk``: --chunk, --stream and the --dask client (when given)."""
     from .schedule import schedule
 
     return schedule(
@@ -758,17 +791,16 @@ def _schedule_for_sweep(args: argparse.Namespace, model: Any, speeds: Any, progr
         progress=progress,
         **_schedule_options(args),
         **_robust_options(args),
+        **bulk,
     )
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     speeds = _parse_speeds(args.speeds)  # refused before the heavy imports when too large
-    import numpy as np
 
-    from .design import sign_convention, signed_gain
-    from .figures import plot_bounds, plot_gains
-    from .interop import check_file_target, schedule_csv_text, schedule_to_mat
-    from .output import atomic_dir, check_target, write_json
+    from .distributed import cluster
+    from .interop import check_file_target
+    from .output import check_target
     from .progress import Progress
     from .symbolic import load_model
 
@@ -778,13 +810,45 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     )
     if args.mat is not None and not mat_inside:
         check_file_target(args.mat, force=args.force)
+    bulk = _bulk(args)  # --chunk and --stream checked before any work
     _check_lmi_size(args.model)  # before the plant file is loaded
     model = load_model(args.model, **_parse_set(args.set))
     _check_lmi_size(model)
     if args.simulate is not None:
         _check_simulate(model, args, speeds)
-    with Progress("sweep", quiet=args.quiet) as progress:
-        s = _schedule_for_sweep(args, model, speeds, progress)
+    with cluster(args.dask) as client:
+        if client is not None:
+            bulk["client"] = client
+        with Progress("sweep", quiet=args.quiet) as progress:
+            s = _schedule_for_sweep(args, model, speeds, progress, bulk)
+        sim_note = _write_sweep(s, args, model, mat_inside, bulk)
+    box = "" if s.uncertain is None else f" and every {s.uncertain.box_text()}"
+    verdict = (
+        f"certified over [{speeds[0]:g}, {speeds[-1]:g}]{box}"
+        if s.certified
+        else f"NOT certified: {s.why_not()}"
+    )
+    print(f"{model.name}: {speeds.size} speeds, {verdict}")
+    mat_note = "" if args.mat is None else f", {args.mat} (gains for MATLAB, K in {args.sign} sign)"
+    peaks_file = "" if args.simulate is None else ", peaks.csv"
+    print(f"wrote {args.out}/sweep.csv, sweep.json, gains.png, bounds.png{peaks_file}{mat_note}")
+    if sim_note:
+        print(sim_note)
+    return 0 if s.certified else 1
+
+
+def _write_sweep(
+    s: Any, args: argparse.Namespace, model: Any, mat_inside: bool, bulk: dict[str, Any]
+) -> str:
+    """sweep.csv, sweep.json, the figures, peaks.csv (--simulate) and the .mat file, written
+    atomically into --out; the --simulate summary line ("" without it)."""
+    import numpy as np
+
+    from .design import sign_convention, signed_gain
+    from .figures import plot_bounds, plot_gains
+    from .interop import schedule_csv_text, schedule_to_mat
+    from .output import atomic_dir, write_json
+
     rows = s.table()
     with atomic_dir(args.out, force=args.force) as tmp:
         text = schedule_csv_text(s, sign=args.sign)
@@ -816,23 +880,11 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         )
         plot_gains(s, tmp / "gains.png")
         plot_bounds(s, tmp / "bounds.png")
-        sim_note = "" if args.simulate is None else _write_peaks(s, args, tmp)
+        sim_note = "" if args.simulate is None else _write_peaks(s, args, tmp, bulk)
         if args.mat is not None:
             mat = tmp / Path(args.mat).name if mat_inside else args.mat
             schedule_to_mat(s, mat, sign=args.sign, force=args.force)
-    box = "" if s.uncertain is None else f" and every {s.uncertain.box_text()}"
-    verdict = (
-        f"certified over [{speeds[0]:g}, {speeds[-1]:g}]{box}"
-        if s.certified
-        else f"NOT certified: {s.why_not()}"
-    )
-    print(f"{model.name}: {speeds.size} speeds, {verdict}")
-    mat_note = "" if args.mat is None else f", {args.mat} (gains for MATLAB, K in {args.sign} sign)"
-    peaks_file = "" if args.simulate is None else ", peaks.csv"
-    print(f"wrote {args.out}/sweep.csv, sweep.json, gains.png, bounds.png{peaks_file}{mat_note}")
-    if sim_note:
-        print(sim_note)
-    return 0 if s.certified else 1
+    return sim_note
 
 
 def _check_simulate(model: Any, args: argparse.Namespace, speeds: np.ndarray) -> None:
@@ -844,8 +896,9 @@ def _check_simulate(model: Any, args: argparse.Namespace, speeds: np.ndarray) ->
     parse_disturbance(args.simulate, model.linearize(**{args.parameter: float(speeds[0])}))
 
 
-def _write_peaks(s: Any, args: argparse.Namespace, tmp: Path) -> str:
-    """--simulate: keep="peaks" at every grid speed into peaks.csv; the summary line."""
+def _write_peaks(s: Any, args: argparse.Namespace, tmp: Path, bulk: dict[str, Any]) -> str:
+    """--simulate: keep="peaks" at every grid speed into peaks.csv (on the --dask cluster, in
+    chunks of --chunk speeds, when given); the summary line."""
     import csv
 
     import numpy as np
@@ -855,6 +908,7 @@ def _write_peaks(s: Any, args: argparse.Namespace, tmp: Path) -> str:
     pk = simulate_batch(
         s, v=s.grid, x0=np.zeros(s.model.n), w=args.simulate, t_final=args.t_final,
         dt=args.dt, keep="peaks", alpha=args.alpha,
+        **{k: v for k, v in bulk.items() if k in ("client", "chunk")},
     )  # fmt: skip
     cols = pk.as_columns()
     with open(tmp / "peaks.csv", "w", encoding="utf-8", newline="") as fh:
@@ -874,6 +928,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
     _check_samples_file(args.disturbance)
     fix = "shorten --t-final, raise --dt or use fewer speeds"
     _check_simulation_size(args.t_final, args.dt, _SMALLEST, speeds.size + 3, fix)
+    from .distributed import cluster
     from .output import check_target
     from .progress import Progress
     from .report import report
@@ -884,7 +939,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
     model = load_model(args.model, **_parse_set(args.set))
     _check_lmi_size(model)
     _check_simulation_size(args.t_final, args.dt, model, speeds.size + 3, fix)
-    with Progress("report", quiet=args.quiet) as progress:
+    bulk = _bulk(args)  # --chunk and --stream checked before any work
+    with cluster(args.dask) as client, Progress("report", quiet=args.quiet) as progress:
         r = report(
             args.model,
             speeds,
@@ -901,6 +957,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
             dt_controller=args.dt_controller,
             **_schedule_options(args),
             **_robust_options(args),
+            **bulk,
+            **({} if client is None else {"client": client}),
         )
     line = r.verdict + (f": {r.reason}" if r.reason else "")
     print(f"{r.data['metadata']['model']['name']}: {speeds.size} speeds, {line}")
@@ -1019,6 +1077,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sign_arg(p)
     _add_design_args(p, single=False)
     _add_robust_args(p)
+    _add_bulk_args(p)
     _add_out_args(p)
     _add_quiet_arg(p)
     p.set_defaults(func=_cmd_sweep)
@@ -1044,6 +1103,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_design_args(p, single=False)
     _add_robust_args(p)
+    _add_bulk_args(p)
     _add_out_args(p)
     _add_quiet_arg(p)
     p.set_defaults(func=_cmd_report)

@@ -179,8 +179,22 @@ def _with_presets(plant: SymbolicPlant, given: set[str]) -> tuple[SymbolicPlant,
     return out, {name: source for name, (_, source) in use.items()}
 
 
-def _simulate(s: Schedule, inp: _Inputs) -> _Runs:
-    """The QFI law at every grid speed (checked against its certificate), and LQR at three.
+def _batches(s: Schedule, sim: dict[str, Any], samples: int, bulk: Mapping[str, Any]) -> Any:
+    """(index of the first speed, BatchTrajectory) of the grid's QFI runs: one batch, or chunks
+    of at most CHUNKED_SAMPLES speed-samples; with ``bulk`` (a client and/or chunk,
+    :mod:`qfi_opt.distributed`) each batch is simulated in chunks on the cluster."""
+    N = s.grid.size
+    if samples <= CHUNKED_SAMPLES:
+        return [(0, simulate_batch(s, v=s.grid, **sim, **bulk))]
+    if not bulk:
+        return simulate_chunks(s, v=s.grid, **sim)
+    per = max(1, CHUNKED_SAMPLES // (samples // N))
+    return ((a, simulate_batch(s, v=s.grid[a : a + per], **sim, **bulk)) for a in range(0, N, per))
+
+
+def _simulate(s: Schedule, inp: _Inputs, bulk: Mapping[str, Any]) -> _Runs:
+    """The QFI law at every grid speed (checked against its certificate), and LQR at three;
+    ``bulk``: the client and chunk of the grid's simulations (:mod:`qfi_opt.distributed`).
 
     Grids of more than CHUNKED_SAMPLES speed-samples are simulated chunk by chunk
     (:func:`qfi_opt.sweep.simulate_chunks`): each run is checked as its chunk is done and only
@@ -190,11 +204,7 @@ def _simulate(s: Schedule, inp: _Inputs) -> _Runs:
     linear = inp.plant.is_linear
     three = sorted({0, (N - 1) // 2, N - 1})
     samples = N * (round(inp.t_final / inp.dt) + 1)
-    if samples <= CHUNKED_SAMPLES:
-        qfi = simulate_batch(s, v=s.grid, **sim)  # exact discretisation for a linear model
-        chunks: Any = [(0, qfi)]
-    else:
-        chunks = simulate_chunks(s, v=s.grid, **sim)
+    chunks = _batches(s, sim, samples, bulk)  # exact discretisation for a linear model
     dists: list[AnyDisturbance] = []
     runs: dict[int, Trajectory] = {}
     checks_: list[SpeedCheck] = []
@@ -437,6 +447,9 @@ def report(
     w_max: float | None = None,
     splits: Mapping[str, int] | None = None,
     dt_controller: float | None = None,
+    client: Any = None,
+    chunk: int | None = None,
+    stream: Any = None,
 ) -> ReportResult:
     """Write the bound certification report of a model over a speed grid.
 
@@ -477,6 +490,11 @@ def report(
         Also the sampled controller with this period [s] (:mod:`qfi_opt.report.sampled`): its
         certificate at every grid speed and its simulation at the three response speeds on the
         model's own f (t_final a whole number of periods).
+    client, chunk, stream
+        A dask.distributed.Client for the bulk work (the uncertain cells and the grid's
+        simulations, ``chunk`` cells or speeds per task) and a Parquet file for the cells, as
+        :func:`qfi_opt.schedule` takes them (:mod:`qfi_opt.distributed`); the report is the same
+        with and without a cluster.
 
     Returns
     -------
@@ -493,6 +511,7 @@ def report(
     if nominal:  # the nominal car is the model's: its parameters, simulations and gains
         inp = dataclasses.replace(inp, plant=inp.plant.with_values(**nominal))
     h = check_dt_controller(dt_controller, inp.t_final)
+    bulk = {k: v for k, v in (("client", client), ("chunk", chunk)) if v is not None}
     step = progress or (lambda fraction, stage: None)
     s = schedule(
         inp.plant, parameter, inp.grid, Q=Q, R=R, alpha=inp.alpha, observer=observer,
@@ -500,8 +519,9 @@ def report(
         max_observer_gain=max_observer_gain, depth=depth, search=search, rate_bound=rate_bound,
         progress=lambda fraction, stage: step(0.8 * fraction, stage),
         uncertain=uncertain, nominal=nominal, w_max=w_max, splits=splits,
+        **bulk, stream=stream,
     )  # fmt: skip
-    r = _simulate(s, inp)
+    r = _simulate(s, inp, bulk)
     step(0.9, "simulated")
     sec = None
     if h is not None:
