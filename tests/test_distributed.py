@@ -15,6 +15,7 @@ import pytest
 
 import qfi_opt
 from qfi_opt import distributed
+from qfi_opt.disturbances import Constant
 from qfi_opt.errors import InputError
 from qfi_opt.robust import make_cells
 
@@ -146,6 +147,60 @@ def test_simulate_batch_on_a_cluster_equals_in_process(model, client):
     np.testing.assert_array_equal(there.u, here.u)
 
 
+_PEAK_COLUMNS = (
+    "v", "peak_x", "peak_e", "error_ratio", "state_envelope_ratio", "state_ratio",
+    "alpha_disturbance",
+)  # fmt: skip
+
+
+def test_simulate_batch_peaks_on_a_cluster_equals_in_process(model, client):
+    """keep="peaks" with a client: each worker returns its chunk's peaks (one speed a chunk, so
+    both workers run some); every column is the in-process one to the last bit, the envelope
+    ratios at the grid speeds included (finite there, nan between grid points)."""
+    s = qfi_opt.schedule(model, "v", GRID, alpha=0.1)
+    v = np.linspace(10.0, 40.0, 7)  # grid speeds at 0, 3 and 6
+    kw = {"v": v, "x0": np.zeros(2), "w": "crosswind:vw=10,gust=2,t0=0.5", "t_final": 2.0,
+          "dt": 0.05, "keep": "peaks", "alpha": 0.1}  # fmt: skip
+    here = qfi_opt.simulate_batch(s, **kw)
+    with dd.get_task_stream(client) as ts:
+        there = qfi_opt.simulate_batch(s, **kw, client=client, chunk=1)
+    assert len({t["worker"] for t in ts.data if "simulate_span" in t["key"]}) == 2
+    assert isinstance(there, qfi_opt.BatchPeaks)
+    for key in _PEAK_COLUMNS:
+        np.testing.assert_array_equal(getattr(there, key), getattr(here, key), err_msg=key)
+    assert np.isfinite(here.error_ratio[[0, 3, 6]]).all() and np.isnan(here.error_ratio[1])
+    assert (here.peak_x > 0).all() and (here.error_ratio[[0, 3, 6]] <= 1.0).all()
+    for key in ("t_final", "dt", "samples", "alpha", "compensate", "method", "backend"):
+        assert getattr(there, key) == getattr(here, key), key
+    assert there.chunk == 1
+    # in chunks in this process (no client): the same again
+    alone = qfi_opt.simulate_batch(s, **kw, chunk=2)
+    for key in _PEAK_COLUMNS:
+        np.testing.assert_array_equal(getattr(alone, key), getattr(here, key), err_msg=key)
+
+
+def test_simulate_batch_with_a_client_checks_its_inputs_first(model, client):
+    """The boundary checks of simulate_batch hold with a client too, before any task is sent."""
+    s = qfi_opt.schedule(model, "v", GRID, alpha=0.1)
+    kw = {"v": GRID, "x0": np.zeros(2), "w": 0.01, "t_final": 1.0, "dt": 0.1}
+    design = s.design_at(20.0)
+    with pytest.raises(InputError, match=r"schedule must be a Schedule \(qfi_opt.schedule\)"):
+        qfi_opt.simulate_batch(design, **kw, client=client)  # type: ignore[call-overload]
+    with pytest.raises(InputError, match="keep must be 'all' or 'peaks'"):
+        qfi_opt.simulate_batch(s, **{**kw, "keep": "most"}, client=client)  # type: ignore[call-overload]
+    with pytest.raises(InputError, match=r"x0 has shape \(3, 1\)"):
+        qfi_opt.simulate_batch(s, **{**kw, "x0": np.zeros(3)}, client=client)
+    with pytest.raises(InputError, match="chunk must be a positive whole number"):
+        qfi_opt.simulate_batch(s, **kw, client=client, chunk=0)
+    with pytest.raises(InputError, match="2 disturbances given for 3 speeds"):
+        two = [Constant(np.array([0.01])), Constant(np.array([0.02]))]
+        qfi_opt.simulate_batch(s, **{**kw, "w": two}, client=client)
+    with pytest.raises(InputError):  # outside the scheduled range
+        qfi_opt.simulate_batch(s, **{**kw, "v": [5.0]}, client=client)
+    with pytest.raises(InputError):  # a bad disturbance spec, on the client
+        qfi_opt.simulate_batch(s, **{**kw, "w": "crosswind:speed=3"}, client=client)
+
+
 def test_stream_writes_every_cell_in_row_groups(model, robust_here, tmp_path: Path):
     """Streamed in chunks of one cell: the rows equal the in-memory
     cells, the summaries and the verdict equal those held in memory, no temporary file left."""
@@ -245,8 +300,19 @@ def test_cli_sweep_on_a_local_cluster(robust_here, tmp_path: Path, capsys):
     from qfi_opt.output import jsonable
 
     out, cells = tmp_path / "sweep", tmp_path / "cells.parquet"
-    args = [*_sweep_args(out), "--dask", "local:2", "--chunk", "1", "--stream", str(cells)]
+    spec = "crosswind:vw=10,gust=2,t0=0.5"
+    args = [*_sweep_args(out), "--dask", "local:2", "--chunk", "1", "--stream", str(cells),
+            "--simulate", spec, "--t-final", "1", "--dt", "0.05"]  # fmt: skip
     assert main(args) == (0 if robust_here.certified else 1)
+    # peaks.csv (keep="peaks" on the cluster, one speed a task) is the in-process one
+    pk = qfi_opt.simulate_batch(robust_here, v=GRID, x0=np.zeros(2), w=spec, t_final=1.0,
+                                dt=0.05, keep="peaks", alpha=0.1)  # fmt: skip
+    rows = (out / "peaks.csv").read_text().splitlines()
+    cols = pk.as_columns()
+    assert rows[0].split(",") == list(cols)
+    assert [r.split(",") for r in rows[1:]] == [
+        [f"{x:.17g}" for x in row] for row in zip(*cols.values(), strict=True)
+    ]
     data = json.loads((out / "sweep.json").read_text())
     ref = jsonable(robust_here.uncertain.as_dict())
     got = data["uncertain"]
@@ -296,7 +362,8 @@ def test_report_on_a_cluster_equals_in_process(model, client, tmp_path: Path):
     assert ub.pop("cells") == [] and ub.pop("cells_file") == str(cells)
     assert ub.pop("cell_count") == len(ua.pop("cells")) == pq.ParquetFile(cells).metadata.num_rows
     why = re.sub(r" \(\d+ of \d+ cells fail\)$", "", ua.pop("why_not"))
-    assert ub.pop("why_not") == f"{why} (every cell's result is in {cells})"
+    streamed_why = f"{why} (every cell's result is in {cells})" if why else ""  # "" if certified
+    assert ub.pop("why_not") == streamed_why
     assert ua == ub
     assert here.verdict == there.verdict
     html = (tmp_path / "there" / "report.html").read_text()
