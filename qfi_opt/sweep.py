@@ -443,6 +443,15 @@ def _chunks(
         yield sl, tr, out.x_norm, out.e_norm
 
 
+@checked(
+    schedule=instance(Schedule, what="a Schedule (qfi_opt.schedule)"),
+    v=points,
+    x0=matrix,
+    w_hat0=optional(matrix),
+    t_final=real,
+    dt=real,
+    method=one_of("auto", "exact", "integrator"),
+)
 def simulate_chunks(
     schedule: Schedule,
     *,

@@ -145,6 +145,24 @@ CALLS: dict[str, tuple[Callable[[World], dict[str, Any]], dict[str, list[Any]]]]
             "method": OPTION,
         },
     ),
+    "simulate_chunks": (
+        lambda w: {
+            "schedule": w.sched,
+            "v": [1.0],
+            "x0": [0.0],
+            "w": Constant([1.0]),
+            "t_final": 1.0,
+            "dt": 0.1,
+        },
+        {
+            "schedule": [None],
+            "v": GRID,
+            "x0": MATRIX,
+            "t_final": REQUIRED_NUMBER,
+            "dt": REQUIRED_NUMBER,
+            "method": OPTION,
+        },
+    ),
     "simulate_scheduled": (
         lambda w: {
             "schedule": w.sched,
