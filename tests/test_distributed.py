@@ -352,6 +352,16 @@ def test_report_on_a_cluster_equals_in_process(model, client, tmp_path: Path):
         MODEL, GRID, out=tmp_path / "there", client=client, chunk=2, stream=cells, **kw
     )
     a, b = (json.loads((tmp_path / r / "certificate.json").read_text()) for r in ("here", "there"))
+    for data in (a, b):
+        qfi_opt.validate_certificate(data)
+    # the schema ties cells_file, cell_count and an empty cells list together
+    for broken in ({"cell_count": None}, {"cells": a["uncertain"]["cells"]}):
+        bad = {**b, "uncertain": {**b["uncertain"], **broken}}
+        bad["uncertain"] = {k: v for k, v in bad["uncertain"].items() if v is not None}
+        with pytest.raises(InputError, match="does not follow its schema"):
+            qfi_opt.validate_certificate(bad)
+    with pytest.raises(InputError, match="does not follow its schema"):  # cells, none streamed
+        qfi_opt.validate_certificate({**a, "uncertain": {**a["uncertain"], "cells": []}})
     a.pop("metadata"), b.pop("metadata")
     ua, ub = a.pop("uncertain"), b.pop("uncertain")
     va, vb = a.pop("verdict"), b.pop("verdict")
