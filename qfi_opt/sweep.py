@@ -509,6 +509,30 @@ def _peaks(
     )  # fmt: skip
 
 
+def _distributed(
+    schedule: Schedule, v: Array, X0: Array, WH0: Array, method: str, *, client: Any,
+    chunk: int | None, w: Any, t_final: float, dt: float, compensate: bool, keep: str,
+    alpha: float | None,
+) -> BatchTrajectory | BatchPeaks:  # fmt: skip
+    """simulate_batch in chunks of speeds, on a cluster when ``client`` is given
+    (:mod:`qfi_opt.distributed`); the inputs (checked by :func:`_checked_inputs`) and the
+    disturbance checked here, on the client, before any chunk is sent."""
+    from . import distributed
+
+    t = output_grid(t_final, dt, whole_steps=True)
+    if keep == "all":  # the whole result is gathered here
+        _check_fits(schedule, v.size, t.size, method)
+    schedule.gains_at(v)  # range check before any work
+    if _is_list(w) and len(w) != v.size:
+        raise InputError(f"{len(w)} disturbances given for {v.size} speeds; give one per speed")
+    if not _is_list(w):
+        _per_speed(w, schedule, v[:1])  # a bad disturbance fails here, not on a worker
+    return distributed.simulate_batch(
+        schedule, client=client, chunk=chunk, keep=keep, v=v, x0=X0, w=w, t_final=t_final,
+        dt=dt, w_hat0=WH0, compensate=compensate, method=method, alpha=alpha,
+    )  # fmt: skip
+
+
 @overload
 def simulate_batch(
     schedule: Schedule,
@@ -523,6 +547,8 @@ def simulate_batch(
     method: Literal["auto", "exact", "integrator"] = ...,
     keep: Literal["all"] = ...,
     alpha: float | None = ...,
+    client: Any = ...,
+    chunk: int | None = ...,
 ) -> BatchTrajectory: ...
 
 
@@ -540,6 +566,8 @@ def simulate_batch(
     method: Literal["auto", "exact", "integrator"] = ...,
     keep: Literal["peaks"],
     alpha: float | None = ...,
+    client: Any = ...,
+    chunk: int | None = ...,
 ) -> BatchPeaks: ...
 
 
@@ -564,6 +592,8 @@ def simulate_batch(
     method: Literal["auto", "exact", "integrator"] = "auto",
     keep: Literal["all", "peaks"] = "all",
     alpha: float | None = None,
+    client: Any = None,
+    chunk: int | None = None,
 ) -> BatchTrajectory | BatchPeaks:
     """Simulate the scheduled law at N constant speeds at once.
 
@@ -591,8 +621,20 @@ def simulate_batch(
     alpha : float, optional
         keep="peaks": the alpha of the certificates the envelope ratios are taken against
         (default: the schedule's alpha); speeds on the schedule's grid only.
+    client : dask.distributed.Client, optional
+        Simulate chunks of ``chunk`` speeds on the cluster's workers
+        (:mod:`qfi_opt.distributed`), with keep="all" or keep="peaks" (each worker returns its
+        chunk's peaks); every speed is simulated on its own, so the result is the same to the
+        last bit.
+    chunk : int, optional
+        Speeds per chunk (with or without a client).
     """
     vv, X0, WH0, how = _checked_inputs(schedule, v, x0, w_hat0, method, keep)
+    if client is not None or chunk is not None:
+        return _distributed(
+            schedule, vv, X0, WH0, how, client=client, chunk=chunk, w=w, t_final=t_final, dt=dt,
+            compensate=compensate, keep=keep, alpha=alpha,
+        )  # fmt: skip
     t = output_grid(t_final, dt, whole_steps=True)
     if keep == "all":
         _check_fits(schedule, vv.size, t.size, how)
