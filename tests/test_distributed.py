@@ -184,7 +184,7 @@ def test_simulate_batch_with_a_client_checks_its_inputs_first(model, client):
     s = qfi_opt.schedule(model, "v", GRID, alpha=0.1)
     kw = {"v": GRID, "x0": np.zeros(2), "w": 0.01, "t_final": 1.0, "dt": 0.1}
     design = s.design_at(20.0)
-    with pytest.raises(InputError, match=r"schedule must be a Schedule \(qfi_opt.schedule\)"):
+    with pytest.raises(InputError, match="simulate_batch needs a Schedule; got Design"):
         qfi_opt.simulate_batch(design, **kw, client=client)  # type: ignore[call-overload]
     with pytest.raises(InputError, match="keep must be 'all' or 'peaks'"):
         qfi_opt.simulate_batch(s, **{**kw, "keep": "most"}, client=client)  # type: ignore[call-overload]
