@@ -996,16 +996,8 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0 if r.ok else 1
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
-        prog="qfi-opt", description="Quasi full information control: design, certify, simulate."
-    )
-    parser.add_argument("--version", action="version", version=f"qfi-opt {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    p = sub.add_parser("design", help="design K, Kw and L for a model")
-    _add_model_args(p)
-    p.set_defaults(func=_cmd_design)
-    p = sub.add_parser("certify", help="design and certify M, beta, the error and the state bound")
+def _add_certify_parser_args(p: argparse.ArgumentParser) -> None:
+    """The options of `qfi-opt certify`."""
     _add_model_args(p)
     p.add_argument("--alpha", type=float, required=True, help="bound on ||dw/dt|| (Assumption 1)")
     p.add_argument(
@@ -1017,8 +1009,10 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DT",
         help="certify the sampled controller (period DT [s], zero-order hold) instead",
     )
-    p.set_defaults(func=_cmd_certify)
-    p = sub.add_parser("simulate", help="simulate the QFI law and the baseline LQR loop")
+
+
+def _add_simulate_parser_args(p: argparse.ArgumentParser) -> None:
+    """The options of `qfi-opt simulate`."""
     _add_model_args(p)
     p.add_argument(
         "--disturbance",
@@ -1039,8 +1033,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_limit_args(p)
     _add_out_args(p)
-    p.set_defaults(func=_cmd_simulate)
-    p = sub.add_parser("codegen", help="C code of the sampled controller, with its certificate")
+
+
+def _add_codegen_parser_args(p: argparse.ArgumentParser) -> None:
+    """The options of `qfi-opt codegen`."""
     _add_model_args(p)
     p.add_argument("--speeds", metavar="START:STOP:N", help="schedule the gains over this grid")
     p.add_argument("--parameter", default="v", help="the scheduling parameter (default v)")
@@ -1055,8 +1051,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--w-max", type=float, help="bound on ||w|| (the residual terms; limits region)")
     _add_limit_args(p)
     _add_out_args(p)
-    p.set_defaults(func=_cmd_codegen)
-    p = sub.add_parser("sweep", help="schedule and certify the law over a range of speeds")
+
+
+def _add_sweep_parser_args(p: argparse.ArgumentParser) -> None:
+    """The options of `qfi-opt sweep`."""
     _add_range_args(p)
     p.add_argument(
         "--alpha", type=float, help="bound on ||dw/dt|| (default: bounds per unit alpha)"
@@ -1080,10 +1078,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bulk_args(p)
     _add_out_args(p)
     _add_quiet_arg(p)
-    p.set_defaults(func=_cmd_sweep)
-    p = sub.add_parser(
-        "report", help="certification report over a speed range: report.html, certificate.json"
-    )
+
+
+def _add_report_parser_args(p: argparse.ArgumentParser) -> None:
+    """The options of `qfi-opt report`."""
     _add_range_args(p)
     p.add_argument("--alpha", type=float, required=True, help="bound on ||dw/dt|| (Assumption 1)")
     p.add_argument(
@@ -1106,10 +1104,42 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bulk_args(p)
     _add_out_args(p)
     _add_quiet_arg(p)
-    p.set_defaults(func=_cmd_report)
-    p = sub.add_parser("reproduce", help="reproduce the paper's Figs. 2, 3, 5 and its numbers")
+
+
+def _add_reproduce_parser_args(p: argparse.ArgumentParser) -> None:
+    """The options of `qfi-opt reproduce`."""
     p.add_argument("--dt", type=float, default=0.01, help="output interval of the simulations [s]")
     _add_out_args(p)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="qfi-opt", description="Quasi full information control: design, certify, simulate."
+    )
+    parser.add_argument("--version", action="version", version=f"qfi-opt {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = sub.add_parser("design", help="design K, Kw and L for a model")
+    _add_model_args(p)
+    p.set_defaults(func=_cmd_design)
+    p = sub.add_parser("certify", help="design and certify M, beta, the error and the state bound")
+    _add_certify_parser_args(p)
+    p.set_defaults(func=_cmd_certify)
+    p = sub.add_parser("simulate", help="simulate the QFI law and the baseline LQR loop")
+    _add_simulate_parser_args(p)
+    p.set_defaults(func=_cmd_simulate)
+    p = sub.add_parser("codegen", help="C code of the sampled controller, with its certificate")
+    _add_codegen_parser_args(p)
+    p.set_defaults(func=_cmd_codegen)
+    p = sub.add_parser("sweep", help="schedule and certify the law over a range of speeds")
+    _add_sweep_parser_args(p)
+    p.set_defaults(func=_cmd_sweep)
+    p = sub.add_parser(
+        "report", help="certification report over a speed range: report.html, certificate.json"
+    )
+    _add_report_parser_args(p)
+    p.set_defaults(func=_cmd_report)
+    p = sub.add_parser("reproduce", help="reproduce the paper's Figs. 2, 3, 5 and its numbers")
+    _add_reproduce_parser_args(p)
     p.set_defaults(func=_cmd_reproduce)
     return parser
 
