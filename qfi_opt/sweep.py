@@ -800,6 +800,94 @@ def _check_wind_profile(profile: Any, nw: int) -> None:
         )
 
 
+def _interp(G: Array, vt: ca.SX, grid: ca.DM, lo: float, hi: float) -> ca.SX:
+    """G(v) piecewise linear in v over the grid, v clamped to [lo, hi]."""
+    out = ca.SX.zeros(G.shape[1], G.shape[2])
+    for i in range(G.shape[1]):
+        for j in range(G.shape[2]):
+            out[i, j] = ca.pw_lin(ca.fmin(ca.fmax(vt, lo), hi), grid, ca.DM(G[:, i, j]))
+    return out
+
+
+def _disturbance_expr(
+    schedule: Schedule,
+    t: ca.SX,
+    vt: ca.SX,
+    w: Any,
+    wind_speed: float | None,
+    wind_profile: Disturbance | None,
+) -> ca.SX:
+    """w(t) of :func:`simulate_scheduled`: the crosswind at v(t) times its profile, or ``w``."""
+    model = schedule.model
+    nw = model.nw
+    values = model.values
+    if wind_speed is not None:
+        fun = getattr(model.module, "crosswind", None)
+        if fun is None or model.module is None:
+            raise InputError("wind_speed needs a model with a crosswind(v_w, p) function")
+        params = model.module.Parameters(
+            **{
+                q.name: (vt if q.name == schedule.parameter else values[q.name])
+                for q in model.parameter_info
+            }
+        )
+        shape = wind_profile(t) if wind_profile is not None else ca.DM.ones(nw)
+        w_expr = ca.vertcat(fun(float(wind_speed), params)) * shape
+    elif w is not None:
+        w_expr = ca.vertcat(as_disturbance(w, nw)(t))
+    else:
+        raise InputError("give a disturbance w or a wind_speed")
+    return w_expr
+
+
+def _integrate(
+    zsym: ca.SX, t: ca.SX, ode: ca.SX, w_expr: ca.SX, L: ca.SX, t_grid: Array, x0v: Array
+) -> tuple[Array, Array]:
+    """z(0) = (x0, -L(0) x0) and z at t_grid[1:] of z' = ode (CVODES, tolerances scaled)."""
+    w_fun = ca.Function("w_of_t", [t], [w_expr, ca.jacobian(w_expr, t)])
+    w_grid = np.array(w_fun.map(t_grid.size)(t_grid[None, :])[0], dtype=np.float64)
+    scale = max(float(np.abs(x0v).max(initial=0.0)), float(np.abs(w_grid).max(initial=0.0)))
+    opts = {
+        "abstol": ATOL * (scale if scale > 0 else 1.0),
+        "reltol": RTOL,
+        "max_num_steps": 100000,
+        "max_step_size": float(t_grid[1] - t_grid[0]),
+    }
+    integ = ca.integrator(
+        "scheduled",
+        "cvodes",
+        {"x": zsym, "t": t, "ode": ode},
+        0.0,
+        t_grid[1:],
+        opts,
+    )
+    z0 = np.concatenate([x0v, -np.array(ca.Function("L0", [t], [L])(0.0)) @ x0v])
+    try:
+        zf = np.array(integ(x0=z0)["xf"], dtype=np.float64)
+    except RuntimeError as exc:
+        raise SolverError(f"the integrator failed: {str(exc).splitlines()[-1]}") from None
+    return z0, zf
+
+
+def _proven_alpha(
+    schedule: Schedule,
+    speed: SpeedProfile | Callable[[Any], Any],
+    w: Any,
+    wind_speed: float | None,
+    wind_profile: Disturbance | None,
+) -> float | None:
+    """The bound on ||dw/dt|| proven for the simulated disturbance (None when unknown)."""
+    nw = schedule.model.nw
+    alpha: float | None = None
+    if wind_speed is not None:
+        profile = wind_profile if wind_profile is not None else Constant(np.ones(nw))
+        rate = speed.max_rate if isinstance(speed, SpeedProfile) else None
+        alpha = _wind_rate_bound(schedule, float(wind_speed), profile, rate)
+    elif w is not None:
+        alpha = getattr(as_disturbance(w, nw), "alpha", None)
+    return alpha
+
+
 @checked(
     speed=function,
     x0=matrix,
@@ -856,32 +944,9 @@ def simulate_scheduled(
     )
     _, A, B, Bw = model.jacobians(pv)
     grid = ca.DM(schedule.grid)
-
-    def interp(G: Array) -> ca.SX:
-        out = ca.SX.zeros(G.shape[1], G.shape[2])
-        for i in range(G.shape[1]):
-            for j in range(G.shape[2]):
-                out[i, j] = ca.pw_lin(ca.fmin(ca.fmax(vt, lo), hi), grid, ca.DM(G[:, i, j]))
-        return out
-
-    K, L = interp(schedule.K), interp(schedule.L)
+    K, L = _interp(schedule.K, vt, grid, lo, hi), _interp(schedule.L, vt, grid, lo, hi)
     Kw = -ca.solve(ca.mtimes(B.T, B), ca.mtimes(B.T, Bw))
-    if wind_speed is not None:
-        fun = getattr(model.module, "crosswind", None)
-        if fun is None or model.module is None:
-            raise InputError("wind_speed needs a model with a crosswind(v_w, p) function")
-        params = model.module.Parameters(
-            **{
-                q.name: (vt if q.name == schedule.parameter else values[q.name])
-                for q in model.parameter_info
-            }
-        )
-        shape = wind_profile(t) if wind_profile is not None else ca.DM.ones(nw)
-        w_expr = ca.vertcat(fun(float(wind_speed), params)) * shape
-    elif w is not None:
-        w_expr = ca.vertcat(as_disturbance(w, nw)(t))
-    else:
-        raise InputError("give a disturbance w or a wind_speed")
+    w_expr = _disturbance_expr(schedule, t, vt, w, wind_speed, wind_profile)
     zsym = ca.SX.sym("z", n + nw)
     x, p = zsym[:n], zsym[n:]
     w_hat = p + ca.mtimes(L, x)
@@ -891,39 +956,12 @@ def simulate_scheduled(
     if rate_correction:
         Ldot = ca.reshape(ca.jacobian(ca.vec(L), t), L.shape[0], L.shape[1])
         pdot = pdot - ca.mtimes(Ldot, x)
-    w_fun = ca.Function("w_of_t", [t], [w_expr, ca.jacobian(w_expr, t)])
-    w_grid = np.array(w_fun.map(t_grid.size)(t_grid[None, :])[0], dtype=np.float64)
-    scale = max(float(np.abs(x0v).max(initial=0.0)), float(np.abs(w_grid).max(initial=0.0)))
-    opts = {
-        "abstol": ATOL * (scale if scale > 0 else 1.0),
-        "reltol": RTOL,
-        "max_num_steps": 100000,
-        "max_step_size": float(t_grid[1] - t_grid[0]),
-    }
-    integ = ca.integrator(
-        "scheduled",
-        "cvodes",
-        {"x": zsym, "t": t, "ode": ca.vertcat(xdot, pdot)},
-        0.0,
-        t_grid[1:],
-        opts,
-    )
-    z0 = np.concatenate([x0v, -np.array(ca.Function("L0", [t], [L])(0.0)) @ x0v])
-    try:
-        zf = np.array(integ(x0=z0)["xf"], dtype=np.float64)
-    except RuntimeError as exc:
-        raise SolverError(f"the integrator failed: {str(exc).splitlines()[-1]}") from None
+    z0, zf = _integrate(zsym, t, ca.vertcat(xdot, pdot), w_expr, L, t_grid, x0v)
     Z = np.hstack([z0[:, None], zf]).T
     outs = ca.Function("outs", [zsym, t], [ca.vertcat(u, w_hat, w_expr)]).map(t_grid.size)
     sig = np.array(outs(Z.T, t_grid[None, :]), dtype=np.float64).T
     uu, wh, ww = sig[:, :m], sig[:, m : m + nw], sig[:, m + nw :]
-    alpha: float | None = None
-    if wind_speed is not None:
-        profile = wind_profile if wind_profile is not None else Constant(np.ones(nw))
-        rate = speed.max_rate if isinstance(speed, SpeedProfile) else None
-        alpha = _wind_rate_bound(schedule, float(wind_speed), profile, rate)
-    elif w is not None:
-        alpha = getattr(as_disturbance(w, nw), "alpha", None)
+    alpha = _proven_alpha(schedule, speed, w, wind_speed, wind_profile)
     speed_rate = speed.max_rate if isinstance(speed, SpeedProfile) else None
     return ScheduledTrajectory(
         t_grid,
