@@ -394,6 +394,50 @@ DISTURBANCE_KINDS = (
 )
 
 
+def _run_setup(
+    inp: _Inputs,
+    nominal: Mapping[str, float] | None,
+    dt_controller: float | None,
+    client: Any,
+    chunk: int | None,
+    progress: Callable[[float, str], None] | None,
+) -> tuple[_Inputs, float | None, dict[str, Any], Callable[[float, str], None]]:
+    """The inputs at the nominal car (when ``nominal``), the checked controller period, the
+    bulk options (client, chunk) and the progress callback of :func:`report`."""
+    if nominal:  # the nominal car is the model's: its parameters, simulations and gains
+        inp = dataclasses.replace(inp, plant=inp.plant.with_values(**nominal))
+    h = check_dt_controller(dt_controller, inp.t_final)
+    bulk = {k: v for k, v in (("client", client), ("chunk", chunk)) if v is not None}
+    step = progress or (lambda fraction, stage: None)
+    return inp, h, bulk, step
+
+
+def _simulate_and_write(
+    target: Path,
+    force: bool,
+    s: Schedule,
+    inp: _Inputs,
+    bulk: Mapping[str, Any],
+    h: float | None,
+    step: Callable[[float, str], None],
+    opts: tuple[int, str, float | None, float | None],
+) -> ReportResult:
+    """The simulations, the sampled controller's section (period ``h``) and the files;
+    ``opts``: depth, search, rate_bound, observer_decay as :func:`report` took them."""
+    r = _simulate(s, inp, bulk)
+    step(0.9, "simulated")
+    sec = None
+    if h is not None:
+        sec = sampled_section(
+            s, h, inp.alpha, r.disturbances, r.three, inp.x0, inp.t_final, inp.plant.is_linear
+        )
+        step(0.95, "sampled controller")
+    settings = _settings(inp, r, *opts)
+    result = _finish(target, force, s, inp, r, settings, sec)
+    step(1.0, "written")
+    return result
+
+
 @checked(
     speeds=grid,
     alpha=real,
@@ -508,11 +552,7 @@ def report(
     """
     target = check_target(out, force=force)
     inp = _check_inputs(model, speeds, alpha, parameter, parameters, disturbance, t_final, dt, x0)
-    if nominal:  # the nominal car is the model's: its parameters, simulations and gains
-        inp = dataclasses.replace(inp, plant=inp.plant.with_values(**nominal))
-    h = check_dt_controller(dt_controller, inp.t_final)
-    bulk = {k: v for k, v in (("client", client), ("chunk", chunk)) if v is not None}
-    step = progress or (lambda fraction, stage: None)
+    inp, h, bulk, step = _run_setup(inp, nominal, dt_controller, client, chunk, progress)
     s = schedule(
         inp.plant, parameter, inp.grid, Q=Q, R=R, alpha=inp.alpha, observer=observer,
         observer_decay=observer_decay, K_method=K_method, state_decay=state_decay,
@@ -521,15 +561,5 @@ def report(
         uncertain=uncertain, nominal=nominal, w_max=w_max, splits=splits,
         **bulk, stream=stream,
     )  # fmt: skip
-    r = _simulate(s, inp, bulk)
-    step(0.9, "simulated")
-    sec = None
-    if h is not None:
-        sec = sampled_section(
-            s, h, inp.alpha, r.disturbances, r.three, inp.x0, inp.t_final, inp.plant.is_linear
-        )
-        step(0.95, "sampled controller")
-    settings = _settings(inp, r, depth, search, rate_bound, observer_decay)
-    result = _finish(target, force, s, inp, r, settings, sec)
-    step(1.0, "written")
-    return result
+    opts = (depth, search, rate_bound, observer_decay)
+    return _simulate_and_write(target, force, s, inp, bulk, h, step, opts)
