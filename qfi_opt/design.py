@@ -427,6 +427,75 @@ def _check_given(plant: LinearPlant, K: Array | None, L: Array | None) -> None:
         )
 
 
+def _checked_gains(
+    plant: LinearPlant,
+    given: dict[str, Any],
+    K_method: str,
+    state_decay: float | None,
+    observer_decay: float | None,
+    max_observer_gain: float | None,
+) -> tuple[Array | None, Array | None, Array | None, Array | None]:
+    """The options of :func:`design` checked: Q, R, K, L (the caller's or the model's)."""
+    n, m, nw = plant.n, plant.m, plant.nw
+    if K_method not in ("lqr", "lmi"):
+        raise InputError(f"{option('K_method')} must be 'lqr' or 'lmi'; got {K_method!r}")
+    for name, val in (
+        ("state_decay", state_decay),
+        ("observer_decay", observer_decay),
+        ("max_observer_gain", max_observer_gain),
+    ):
+        if val is not None and not (np.isfinite(val) and val > 0):
+            raise InputError(f"{option(name)} must be a positive finite number; got {val}")
+    chosen = _model_defaults(
+        plant,
+        given,
+        lqr_only=K_method == "lqr" and state_decay is None,
+        lmi_observer=observer_decay is not None or max_observer_gain is not None,
+    )
+    Qm = None if chosen["Q"] is None else check_weight(chosen["Q"], "Q", n, definite=False)
+    Rm = None if chosen["R"] is None else check_weight(chosen["R"], "R", m, definite=True)
+    Km = None if chosen["K"] is None else as_matrix(chosen["K"], "K", (m, n))
+    Lm = None if chosen["L"] is None else as_matrix(chosen["L"], "L", (nw, n))
+    if Km is None and (K_method == "lqr" or state_decay is None) and (Qm is None or Rm is None):
+        raise InputError(
+            f"give the LQR weights {option('Q')} and {option('R')} (or a gain {option('K')}, or "
+            f"{option('K_method', 'lmi')} with {option('state_decay')})"
+        )
+    _check_given(plant, Km, Lm)
+    return Qm, Rm, Km, Lm
+
+
+def _designed_gains(
+    plant: LinearPlant,
+    gains: tuple[Array | None, Array | None, Array | None, Array | None],
+    K_method: str,
+    state_decay: float | None,
+    observer_decay: float | None,
+    max_observer_gain: float | None,
+    stats: list[lmi.SolveStats],
+) -> dict[str, Any]:
+    """Steps 3 and 2 of :func:`design` for the gains not given: the Design fields of K and L."""
+    Qm, Rm, Km, Lm = gains
+    # Step 3 (independent of steps 1 and 2): K.
+    P, K_used, decay = None, "given", None
+    if Km is None:
+        Km, P, K_used, decay = _state_feedback(plant, Qm, Rm, K_method, state_decay, stats)
+    # Step 2: L with -L Bw Hurwitz.
+    L_used, obs_decay = "given", None
+    if Lm is None:
+        Lm, obs_decay = _observer(plant, Km, observer_decay, max_observer_gain, stats)
+        L_used = "lmi"
+    return {
+        "K": Km,
+        "L": Lm,
+        "P": P,
+        "K_method": K_used,
+        "L_method": L_used,
+        "state_decay": decay,
+        "observer_decay": obs_decay,
+    }
+
+
 @checked(
     Q=optional(matrix),
     R=optional(matrix),
@@ -492,61 +561,24 @@ def design(
     InputError, AssumptionError, InfeasibleError, SolverError
     """
     plant = _as_plant(plant, disturbance_inputs)
-    n, m, nw = plant.n, plant.m, plant.nw
-    if K_method not in ("lqr", "lmi"):
-        raise InputError(f"{option('K_method')} must be 'lqr' or 'lmi'; got {K_method!r}")
-    for name, val in (
-        ("state_decay", state_decay),
-        ("observer_decay", observer_decay),
-        ("max_observer_gain", max_observer_gain),
-    ):
-        if val is not None and not (np.isfinite(val) and val > 0):
-            raise InputError(f"{option(name)} must be a positive finite number; got {val}")
-    chosen = _model_defaults(
-        plant,
-        {"Q": Q, "R": R, "K": K, "L": L},
-        lqr_only=K_method == "lqr" and state_decay is None,
-        lmi_observer=observer_decay is not None or max_observer_gain is not None,
-    )
-    Qm = None if chosen["Q"] is None else check_weight(chosen["Q"], "Q", n, definite=False)
-    Rm = None if chosen["R"] is None else check_weight(chosen["R"], "R", m, definite=True)
-    Km = None if chosen["K"] is None else as_matrix(chosen["K"], "K", (m, n))
-    Lm = None if chosen["L"] is None else as_matrix(chosen["L"], "L", (nw, n))
-    if Km is None and (K_method == "lqr" or state_decay is None) and (Qm is None or Rm is None):
-        raise InputError(
-            f"give the LQR weights {option('Q')} and {option('R')} (or a gain {option('K')}, or "
-            f"{option('K_method', 'lmi')} with {option('state_decay')})"
-        )
-    _check_given(plant, Km, Lm)
-
+    given = {"Q": Q, "R": R, "K": K, "L": L}
+    gains = _checked_gains(plant, given, K_method, state_decay, observer_decay, max_observer_gain)
     # Assumptions 2 and 3, before any work.
     checks = [check_stabilizable(plant), check_matching(plant, raise_error=not allow_mismatch)]
     stats: list[lmi.SolveStats] = []
     # Step 1: Kw with B Kw + Bw = 0.
     Kw, residual = matching_gain(plant)
-    # Step 3 (independent of steps 1 and 2): K.
-    P, K_used, decay = None, "given", None
-    if Km is None:
-        Km, P, K_used, decay = _state_feedback(plant, Qm, Rm, K_method, state_decay, stats)
-    # Step 2: L with -L Bw Hurwitz.
-    L_used, obs_decay = "given", None
-    if Lm is None:
-        Lm, obs_decay = _observer(plant, Km, observer_decay, max_observer_gain, stats)
-        L_used = "lmi"
+    fields = _designed_gains(
+        plant, gains, K_method, state_decay, observer_decay, max_observer_gain, stats
+    )
     return Design(
         plant=plant,
-        K=Km,
         Kw=Kw,
-        L=Lm,
-        Q=Qm,
-        R=Rm,
-        P=P,
-        K_method=K_used,
-        L_method=L_used,
-        state_decay=decay,
-        observer_decay=obs_decay,
+        Q=gains[0],
+        R=gains[1],
         matching_residual=residual,
         matched=checks[1].holds,
         assumptions=tuple(checks),
         solver_stats=tuple(stats),
+        **fields,
     )
