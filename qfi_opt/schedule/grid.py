@@ -223,6 +223,77 @@ def _observer_gains(
     return np.broadcast_to(L, (N, nw, n)).copy()
 
 
+def _design_and_certify(
+    plant: SymbolicPlant,
+    parameter: str,
+    g: Array,
+    Q: ArrayLike | None,
+    R: ArrayLike | None,
+    alpha: float | None,
+    observer: Literal["scheduled", "constant"],
+    opts: _Options,
+    depth: int,
+    search: Literal["coarse", "full"],
+    rate_bound: float | None,
+    box: Any,
+    bulk: Any,
+    w_max: float | None,
+    progress: Callable[[float, str], None] | None,
+) -> Schedule:
+    """The work of :func:`schedule` once its inputs are checked: gains and certificates at the
+    grid points, the intervals between them, the time-varying and the uncertain cars' ones."""
+    Qm, Rm = _weights(plant, Q, R)
+    report = progress or (lambda fraction, stage: None)
+    A, B, Bw = plant.linearize_many(**{parameter: g})
+    report(0.05, "linearized")
+    Kw = _check_assumptions(plant, parameter, g, A, B, Bw)  # before any work
+    if box is not None:
+        check_full_rank(B, g, parameter)
+    K = _state_feedback(A, B, Qm, Rm, opts, [f"{parameter} = {v:g}" for v in g])
+    L = _observer_gains(A, B, Bw, K, observer, opts)
+    report(0.25, "gains designed")
+    pts, _ = withdraw_unmatched_points(certify_arrays(A, B, Bw, K, Kw, L, search=search), B, Kw, Bw)
+    report(0.55, "grid points certified")
+    draft = _Draft(g, K, L, pts, observer, plant.n, plant.nw)
+    pi = _PlantIntervals.build(plant, parameter)
+    intervals, pieces = _certify_intervals(pi, draft, depth)
+    intervals = _check_matching_between(pi, plant, parameter, g, intervals)
+    report(0.85, "intervals certified")
+    tv = time_varying_certificate(pi, draft, intervals, pieces, rate_bound)
+    report(1.0 if box is None else 0.9, "time-varying certificate")
+    robust = None
+    if box is not None:
+        options = RobustOptions(alpha=alpha, w_max=w_max, depth=depth)
+        gains, lyap = (K, L), (pts.closed_loop.P, pts.observer.P)
+        problem = robust_problem(plant, parameter, g, gains, lyap, box, options)
+        robust = robust_certificate(problem, box) if bulk is None else bulk(problem, box)
+        report(1.0, "uncertain cars certified")
+    return Schedule(
+        model=plant,
+        parameter=parameter,
+        grid=g,
+        A=A,
+        B=B,
+        Bw=Bw,
+        K=K,
+        Kw=Kw,
+        L=L,
+        Q=Qm,
+        R=Rm,
+        alpha=alpha,
+        observer=observer,
+        points=pts,
+        intervals=tuple(intervals),
+        time_varying=tv,
+        assumptions=(),
+        K_method=opts.K_method,
+        state_decay=opts.state_decay,
+        observer_decay=opts.observer_decay,
+        max_observer_gain=opts.max_observer_gain,
+        uncertain=robust,
+    )
+
+
 @checked(
     parameter=instance(str, what="the name of a parameter"),
     grid=grid,
@@ -332,53 +403,7 @@ def schedule(
     bulk = _check_bulk(client, chunk, stream, box)
     if box is not None:  # the gains are designed at the nominal car
         plant = plant.with_values(**box.nominal_values)
-    Qm, Rm = _weights(plant, Q, R)
-    report = progress or (lambda fraction, stage: None)
-    A, B, Bw = plant.linearize_many(**{parameter: g})
-    report(0.05, "linearized")
-    Kw = _check_assumptions(plant, parameter, g, A, B, Bw)  # before any work
-    if box is not None:
-        check_full_rank(B, g, parameter)
-    K = _state_feedback(A, B, Qm, Rm, opts, [f"{parameter} = {v:g}" for v in g])
-    L = _observer_gains(A, B, Bw, K, observer, opts)
-    report(0.25, "gains designed")
-    pts, _ = withdraw_unmatched_points(certify_arrays(A, B, Bw, K, Kw, L, search=search), B, Kw, Bw)
-    report(0.55, "grid points certified")
-    draft = _Draft(g, K, L, pts, observer, plant.n, plant.nw)
-    pi = _PlantIntervals.build(plant, parameter)
-    intervals, pieces = _certify_intervals(pi, draft, depth)
-    intervals = _check_matching_between(pi, plant, parameter, g, intervals)
-    report(0.85, "intervals certified")
-    tv = time_varying_certificate(pi, draft, intervals, pieces, rate_bound)
-    report(1.0 if box is None else 0.9, "time-varying certificate")
-    robust = None
-    if box is not None:
-        options = RobustOptions(alpha=alpha, w_max=w_max, depth=depth)
-        gains, lyap = (K, L), (pts.closed_loop.P, pts.observer.P)
-        problem = robust_problem(plant, parameter, g, gains, lyap, box, options)
-        robust = robust_certificate(problem, box) if bulk is None else bulk(problem, box)
-        report(1.0, "uncertain cars certified")
-    return Schedule(
-        model=plant,
-        parameter=parameter,
-        grid=g,
-        A=A,
-        B=B,
-        Bw=Bw,
-        K=K,
-        Kw=Kw,
-        L=L,
-        Q=Qm,
-        R=Rm,
-        alpha=alpha,
-        observer=observer,
-        points=pts,
-        intervals=tuple(intervals),
-        time_varying=tv,
-        assumptions=(),
-        K_method=K_method,
-        state_decay=state_decay,
-        observer_decay=observer_decay,
-        max_observer_gain=max_observer_gain,
-        uncertain=robust,
-    )
+    return _design_and_certify(
+        plant, parameter, g, Q, R, alpha, observer, opts, depth, search, rate_bound, box, bulk,
+        w_max, progress,
+    )  # fmt: skip
