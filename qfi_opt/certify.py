@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 from . import lmi
 from .design import Design
 from .errors import InfeasibleError, InputError, SolverError, option
+from .l1_bound import l1_riemann_lyapunov
 from .lyapunov import solve_lyapunov
 from .verify import (
     TINY,
@@ -703,7 +704,13 @@ L1_MAX_STEPS = 20000
 
 
 def l1_gains(
-    A: Enclosure, G: Array, C: Array, decay: DecayBounds, *, steps: int = L1_STEPS
+    A: Enclosure,
+    G: Array,
+    C: Array,
+    decay: DecayBounds,
+    *,
+    steps: int = L1_STEPS,
+    method: Literal["lyapunov", "entrywise"] = "lyapunov",
 ) -> Array:
     """Proven upper bounds on int_0^inf ||C exp(A s) G|| ds for each A of the stack.
 
@@ -718,8 +725,13 @@ def l1_gains(
     that M e^{beta T} = 1e-4. The decay certificate is not taken on trust: (M, beta) are
     re-proven from its Lyapunov matrix P for A (:func:`verify_decay`). inf where that fails, or
     where the loop is so stiff that more than L1_MAX_STEPS steps would be needed.
+
+    ``method="lyapunov"`` (default) carries exp(A k h) as float matrices with one error radius
+    in the norm of P (:func:`qfi_opt.l1_bound.l1_riemann_lyapunov`: no wrapping) and falls back
+    to the entrywise interval powers of exp(A h) where that gives nothing finite;
+    ``"entrywise"`` uses the interval powers alone (their radii wrap for a non-normal A).
     """
-    N, nz, _ = A.mid.shape
+    N = A.mid.shape[0]
     out = np.full(N, np.inf)
     decay = verify_decay(A, decay.P, "L1 tail")
     ok = decay.verified & (decay.beta < 0)
@@ -737,16 +749,41 @@ def l1_gains(
     steps = max(steps, int(need[idx].max()))
     h = T / steps
     E, hull = _expm_step(Ak, h)
+    res = np.full(idx.size, np.inf)
+    if method == "lyapunov":
+        res = l1_riemann_lyapunov(E, hull, C, G, M, beta, h, steps)
+    # the entrywise interval powers where the Lyapunov-norm radius gave nothing finite
+    todo = ~np.isfinite(res)
+    if todo.any():
+        res[todo] = _l1_entrywise(
+            Enclosure(E.mid[todo], E.rad[todo]),
+            Enclosure(hull.mid[todo], hull.rad[todo]),
+            C,
+            G,
+            M[todo],
+            beta[todo],
+            h[todo],
+            steps,
+        )
+    out[idx] = np.where(np.isfinite(res), res, np.inf)
+    return out
+
+
+def _l1_entrywise(
+    E: Enclosure, hull: Enclosure, C: Array, G: Array, M: Array, beta: Array, h: Array, steps: int
+) -> Array:
+    """The upper Riemann sum of :func:`l1_gains` with exp(A k h) enclosed by interval powers of
+    E (sound, but the radii wrap for a non-normal A)."""
+    nz = E.mid.shape[-1]
     CG, Gx = exact(C), exact(G)
-    P = exact(np.broadcast_to(np.eye(nz), Ak.mid.shape).copy())  # exp(A k h)
-    total = np.zeros(idx.size)
+    P = exact(np.broadcast_to(np.eye(nz), E.mid.shape).copy())  # exp(A k h)
+    total = np.zeros(E.mid.shape[0])
     for _ in range(steps):
         total = total + h * norm2_upper(CG @ P @ hull @ Gx)
         P = P @ E
     tail = norm2_upper(CG) * M / np.abs(beta) * norm2_upper(P @ Gx)
     res = (total + tail) * (1 + 1e-12)
-    out[idx] = np.where(np.isfinite(res), res, np.inf)
-    return out
+    return np.where(np.isfinite(res), res, np.inf)
 
 
 @dataclass(frozen=True)
