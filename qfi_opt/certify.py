@@ -856,7 +856,7 @@ def certify_arrays(
     if tight:
         eye_w = np.eye(nw)
         err_l1 = l1_gains(F, -eye_w, eye_w, obs)
-        cl_z = decay_bounds(Acl, search="none")
+        cl_z = decay_bounds(Acl, search=search)  # a slow rate would need too many steps
         G = np.vstack([np.zeros((n, nw)), -eye_w])
         C = np.hstack([np.eye(n), np.zeros((n, nw))])
         state_l1 = l1_gains(Acl, G, C, cl_z)
