@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from . import lmi
 from .design import Design
 from .errors import InfeasibleError, InputError, SolverError, option
-from .l1_bound import l1_riemann_lyapunov
+from .l1_bound import l1_lyapunov
 from .lyapunov import solve_lyapunov
 from .verify import (
     TINY,
@@ -727,7 +727,8 @@ def l1_gains(
     where the loop is so stiff that more than L1_MAX_STEPS steps would be needed.
 
     ``method="lyapunov"`` (default) carries exp(A k h) as float matrices with one error radius
-    in the norm of P (:func:`qfi_opt.l1_bound.l1_riemann_lyapunov`: no wrapping) and falls back
+    in the norm of P (:func:`qfi_opt.l1_bound.l1_lyapunov`: no wrapping, a second-order step bound and a horizon
+    that stops once the tail is negligible) and falls back
     to the entrywise interval powers of exp(A h) where that gives nothing finite;
     ``"entrywise"`` uses the interval powers alone (their radii wrap for a non-normal A).
     """
@@ -740,32 +741,29 @@ def l1_gains(
     with np.errstate(all="ignore"):
         T_all = np.log(1e4 * decay.M) / np.abs(decay.beta)
         need = np.ceil(2.0 * _inf_norm_upper(A) * T_all)  # steps that keep ||A h|| <= 1/2
-    ok &= np.isfinite(need) & (need <= L1_MAX_STEPS)
-    if not ok.any():
-        return out
-    idx = np.flatnonzero(ok)
-    Ak = Enclosure(A.mid[idx], A.rad[idx])
-    M, beta, T = decay.M[idx], decay.beta[idx], T_all[idx]
-    steps = max(steps, int(need[idx].max()))
-    h = T / steps
-    E, hull = _expm_step(Ak, h)
-    res = np.full(idx.size, np.inf)
-    if method == "lyapunov":
-        res = l1_riemann_lyapunov(E, hull, C, G, M, beta, h, steps)
-    # the entrywise interval powers where the Lyapunov-norm radius gave nothing finite
-    todo = ~np.isfinite(res)
-    if todo.any():
-        res[todo] = _l1_entrywise(
-            Enclosure(E.mid[todo], E.rad[todo]),
-            Enclosure(hull.mid[todo], hull.rad[todo]),
+    ok &= np.isfinite(T_all) & (T_all > 0)
+    if method == "lyapunov" and ok.any():
+        i = np.flatnonzero(ok)
+        out[i] = l1_lyapunov(
+            Enclosure(A.mid[i], A.rad[i]),
             C,
             G,
-            M[todo],
-            beta[todo],
-            h[todo],
-            steps,
+            decay.M[i],
+            decay.beta[i],
+            decay.P[i],
+            T_all[i],
+            steps=steps,
+            max_steps=L1_MAX_STEPS,
         )
-    out[idx] = np.where(np.isfinite(res), res, np.inf)
+    # the entrywise interval powers where the Lyapunov-norm radius gave nothing finite
+    idx = np.flatnonzero(ok & ~np.isfinite(out) & np.isfinite(need) & (need <= L1_MAX_STEPS))
+    if idx.size == 0:
+        return out
+    Ak = Enclosure(A.mid[idx], A.rad[idx])
+    steps = max(steps, int(need[idx].max()))
+    h = T_all[idx] / steps
+    E, hull = _expm_step(Ak, h)
+    out[idx] = _l1_entrywise(E, hull, C, G, decay.M[idx], decay.beta[idx], h, steps)
     return out
 
 

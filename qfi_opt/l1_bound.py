@@ -23,13 +23,14 @@ steps. P is never factorised or inverted: only the norm equivalence above is use
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .verify import TINY, Enclosure, U, exact, max_eig_upper, norm2_upper
+from .verify import TINY, Enclosure, U, exact, max_eig_upper, min_eig_lower, norm2_upper
 
-__all__ = ["l1_riemann_lyapunov", "spectral_norm_upper"]
+__all__ = ["l1_lyapunov", "spectral_norm_upper"]
 
 Array = NDArray[np.float64]
 
@@ -55,53 +56,150 @@ def spectral_norm_upper(X: Enclosure) -> Array:
     return np.minimum(fro, spec)
 
 
-def l1_riemann_lyapunov(
+#: Step length: a h <= H_RATE (a >= ||A||_2), so that the second-order step bound is within
+#: about (a h)^2 / 6 of the integrand's average over the step.
+H_RATE = 0.05
+#: Steps between checks of the tail; an instance stops once its tail bound is below TAIL_RTOL
+#: of the integral so far (or at the horizon T where M e^{beta T} = 1e-4).
+CHUNK = 200
+TAIL_RTOL = 1e-4
+
+
+@dataclass
+class _State:
+    """Per instance: exp(A k h) = Phi + e with ||e||_P <= eps, and the integral so far."""
+
+    phi: Array
+    eps: Array
+    total: Array
+
+
+def _chunk(
     E: Enclosure,
     hull: Enclosure,
+    A: Enclosure,
     C: Array,
     G: Array,
     M: Array,
     beta: Array,
     h: Array,
     steps: int,
-) -> Array:
-    """Proven upper bounds on int_0^inf ||C exp(A s) G|| ds for each A of a stack.
-
-    ``E`` encloses exp(A h) and ``hull`` exp(A tau) for every tau in [0, h] (for every A of the
-    enclosure the decay certificate was proven for); (M, beta) a proven decay certificate of A
-    (beta < 0, M >= sqrt(cond P) of its Lyapunov matrix P); ``steps`` steps of length h cover
-    [0, T]. On [k h, (k+1) h] the integrand is C Phi_k X G + C e_k X G with X in ``hull``, so it
-    is at most ||C Phi_k hull G|| + ||C|| M eps_k ||hull|| ||G|| (the module's recursion for
-    eps_k); beyond T = steps h at most ||C|| M / |beta| (||Phi_N G|| + M eps_N ||G||).
-    inf where a figure is not finite.
-    """
-    N, n, _ = E.mid.shape
-    Et = E.mid
+    st: _State,
+) -> _State:
+    """``steps`` steps of the module's recursion from ``st``, adding the integral over them
+    (the bounds of :func:`l1_lyapunov`, computed batched after the recursion)."""
+    n = E.mid.shape[1]
     with np.errstate(all="ignore"):
         delta = norm2_upper(Enclosure(np.zeros_like(E.rad), E.rad))
         contract = np.exp(beta * h) * _UP  # ||exp(A h)||_P <= e^{beta h}
-        n_hull = norm2_upper(hull)
-    nC, nG = float(norm2_upper(C)), float(norm2_upper(G))
     Ce, Ge = exact(C), exact(G)
-    Phi = np.broadcast_to(np.eye(n), (N, n, n)).copy()
-    eps = np.zeros(N)
-    pieces = []
-    extra = np.zeros(N)
+    first = (exact(np.broadcast_to(np.eye(n), A.mid.shape)) + A.scale(h)) @ Ge  # (I + h A) G
+    Phi, eps = st.phi, st.eps
+    parts: dict[str, list[Enclosure]] = {"hull": [], "start": [], "end": [], "cphi": []}
+    eps_k = []
     for _ in range(steps):
-        pieces.append(Ce @ exact(Phi) @ hull @ Ge)
-        with np.errstate(all="ignore"):
-            extra = extra + h * (nC * M * eps * n_hull * nG) * _UP
-        prod = exact(Phi) @ exact(Et)
+        CP = Ce @ exact(Phi)
+        parts["cphi"].append(CP)
+        parts["hull"].append(CP @ hull @ Ge)
+        parts["start"].append(CP @ Ge)
+        parts["end"].append(CP @ first)
+        eps_k.append(eps)
+        prod = exact(Phi) @ exact(E.mid)
         with np.errstate(all="ignore"):
             rho = norm2_upper(Enclosure(np.zeros_like(prod.rad), prod.rad))
             eps = (contract * eps + M * (norm2_upper(Phi) * delta + rho) * _UP) * _UP + TINY
         Phi = prod.mid
-    mid = np.stack([p.mid for p in pieces], axis=1)
-    rad = np.stack([p.rad for p in pieces], axis=1)
-    norms = spectral_norm_upper(Enclosure(mid, rad))  # (N, steps)
+    nrm = {k: spectral_norm_upper(_stack(v)) for k, v in parts.items()}
+    nC, nG = float(norm2_upper(C)), float(norm2_upper(G))
     with np.errstate(all="ignore"):
-        total = (h[:, None] * norms * _UP).sum(axis=1) * (1.0 + steps * U * 2) + extra
-        end = norm2_upper(exact(Phi) @ Ge) + M * eps * nG
-        tail = nC * M / np.abs(beta) * end * _UP
-        res = (total + tail) * (1 + 1e-12)
-    return np.where(np.isfinite(res) & (res >= 0), res, math.inf)
+        a = norm2_upper(A)
+        hk = h[:, None]
+        upper = hk * nrm["hull"]
+        rem = (a * a * h**3 * np.exp(a * h) / 6.0 * _UP * _UP)[:, None]
+        trap = (0.5 * hk * (nrm["start"] + nrm["end"]) * _UP + nrm["cphi"] * nG * rem) * _UP
+        err = hk * nC * M[:, None] * np.stack(eps_k, 1) * norm2_upper(hull)[:, None] * nG * _UP
+        per_step = np.minimum(upper, trap) * _UP + err
+        total = st.total + per_step.sum(axis=1) * (1.0 + (steps + 2) * U * 2)
+    return _State(Phi, eps, total * _UP)
+
+
+def _stack(parts: list[Enclosure]) -> Enclosure:
+    return Enclosure(np.stack([p.mid for p in parts], 1), np.stack([p.rad for p in parts], 1))
+
+
+def _tail(st: _State, C: Array, G: Array, M: Array, beta: Array, P: Array) -> Array:
+    """A bound on int_t^inf ||C exp(A s) G|| ds, exp(A t) = Phi + e, ||e||_P <= eps: the
+    smaller of ||C|| M / |beta| (||Phi G|| + M eps ||G||) and, by ||exp(A s) y||_P <= e^{beta s}
+    ||y||_P and ||C y|| <= ||C|| ||y||_P / sqrt(lambda_min(P)),
+    ||C|| (sqrt(lambda_max(G'Phi'P Phi G)) + eps sqrt(lambda_max(P)) ||G||) / sqrt(lambda_min(P))
+    / |beta| (which keeps the direction of Phi G relative to P)."""
+    nC, nG = float(norm2_upper(C)), float(norm2_upper(G))
+    with np.errstate(all="ignore"):
+        end = norm2_upper(exact(st.phi) @ exact(G)) + M * st.eps * nG
+        plain = nC * M / np.abs(beta) * end * _UP * _UP
+        Y = exact(st.phi) @ exact(G)
+        p_lo, p_hi = min_eig_lower(P), max_eig_upper(P)
+        quad = np.sqrt(np.maximum(max_eig_upper((Y.T @ exact(P) @ Y).sym()), 0.0)) * _UP
+        in_p = (quad + st.eps * np.sqrt(p_hi) * nG * _UP) * _UP
+        tight = nC * in_p / np.sqrt(p_lo) / np.abs(beta) * _UP * _UP
+        tight = np.where((p_lo > 0) & np.isfinite(tight), tight, np.inf)
+    return np.minimum(plain, tight)
+
+
+def l1_lyapunov(
+    A: Enclosure,
+    C: Array,
+    G: Array,
+    M: Array,
+    beta: Array,
+    P: Array,
+    T: Array,
+    *,
+    steps: int,
+    max_steps: int,
+) -> Array:
+    """Proven upper bounds on int_0^inf ||C exp(A s) G|| ds for each A of a stack.
+
+    (M, beta) is a proven decay certificate of every A in the enclosure by the Lyapunov matrix
+    P (A'P + PA <= 2 beta P proven, beta < 0, M >= sqrt(cond P)), T the horizon where M e^{beta T} is small. The step
+    is h = min(T / steps, H_RATE / a, 1 / (2 ||A||_inf)) (a >= ||A||_2); with the Taylor
+    enclosures E of exp(A h) and ``hull`` of exp(A tau), tau in [0, h]
+    (:func:`qfi_opt.certify._expm_step`) and exp(A k h) = Phi_k + e_k, the integral over
+    [k h, (k+1) h] is at most h ||C|| M eps_k ||hull|| ||G|| plus the smaller of
+
+    * h ||C Phi_k hull G|| (an upper Riemann sum), and
+    * h (||C Phi_k G|| + ||C Phi_k (I + h A) G||) / 2 + ||C Phi_k|| ||G|| a^2 h^3 e^{a h} / 6:
+      exp(A tau) = I + tau A + R(tau) with ||R(tau)|| <= (a tau)^2 e^{a tau} / 2, and
+      tau -> ||Y0 + tau Y1|| is convex, so its integral is below the trapezoid.
+
+    From t on, the rest is at most ||C|| M / |beta| (||Phi G|| + M eps ||G||) (any t: this holds
+    whenever the sum stops); each instance stops once that is below TAIL_RTOL of its sum, at T,
+    or after ``max_steps``. inf where a figure is not finite.
+    """
+    from .certify import _expm_step, _inf_norm_upper
+
+    N, n, _ = A.mid.shape
+    with np.errstate(all="ignore"):
+        h = np.minimum(np.minimum(T / steps, H_RATE / norm2_upper(A)), 0.5 / _inf_norm_upper(A))
+    out = np.full(N, math.inf)
+    ok = np.isfinite(h) & (h > 0)
+    act = np.flatnonzero(ok)
+    st = _State(
+        np.broadcast_to(np.eye(n), (act.size, n, n)).copy(), np.zeros(act.size), np.zeros(act.size)
+    )
+    done_steps = 0
+    while act.size and done_steps < max_steps:
+        Ak = Enclosure(A.mid[act], A.rad[act])
+        E, hull = _expm_step(Ak, h[act])
+        k = min(CHUNK, max_steps - done_steps)
+        st = _chunk(E, hull, Ak, C, G, M[act], beta[act], h[act], k, st)
+        done_steps += k
+        with np.errstate(all="ignore"):
+            res = (st.total + _tail(st, C, G, M[act], beta[act], P[act])) * (1 + 1e-12)
+        stop = (res <= st.total * (1 + TAIL_RTOL)) | (done_steps * h[act] >= T[act])
+        stop |= ~np.isfinite(res) | (done_steps >= max_steps)
+        out[act[stop]] = res[stop]
+        keep = ~stop
+        act = act[keep]
+        st = _State(st.phi[keep], st.eps[keep], st.total[keep])
+    return np.where(np.isfinite(out) & (out >= 0), out, math.inf)

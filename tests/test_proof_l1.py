@@ -1,0 +1,144 @@
+"""The L1 bound in the Lyapunov norm (qfi_opt.l1_bound): sound, finite where interval powers wrap.
+
+The reference is the L1 norm int_0^inf ||C exp(A s) G|| ds itself, computed independently by a
+fine trapezoid quadrature of scipy's expm (shrunk by QUAD_RTOL before the comparison, so that
+quadrature error cannot make an unsound bound pass), and for Jordan blocks its closed form
+int_0^inf s^{k-1} / (k-1)! e^{-l s} ds = 1 / l^k.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import math
+from fractions import Fraction
+
+import numpy as np
+import pytest
+import scipy.integrate
+import scipy.linalg
+
+from qfi_opt.l1_bound import spectral_norm_upper
+from qfi_opt.verify import Enclosure, exact
+
+cm = importlib.import_module("qfi_opt.certify")
+
+QUAD_RTOL = 1e-3
+#: The upper Riemann sum is above the integral by about the step's relative size.
+L1_RTOL = 3e-2
+
+
+def l1_quadrature(A: np.ndarray, G: np.ndarray, C: np.ndarray, points: int = 20001) -> float:
+    """int_0^T ||C exp(A s) G||_2 ds by the trapezoid rule, T = 60 / |spectral abscissa|."""
+    s_max = -np.linalg.eigvals(A).real.max()
+    s = np.linspace(0.0, 60.0 / s_max, points)
+    step = scipy.linalg.expm(A * (s[1] - s[0]))
+    X = G.copy()
+    vals = np.empty(points)
+    for k in range(points):
+        vals[k] = np.linalg.norm(C @ X, 2)
+        X = step @ X
+    return float(scipy.integrate.trapezoid(vals, s))
+
+
+def jordan(lam: float, k: int, off: float = 1.0) -> np.ndarray:
+    return -lam * np.eye(k) + off * np.diag(np.ones(k - 1), 1)
+
+
+def random_matrices(count: int, seed: int = 3) -> list[np.ndarray]:
+    """Hurwitz matrices of n = 2..6: random, strongly non-normal (large upper part), Jordan."""
+    rng = np.random.default_rng(seed)
+    out: list[np.ndarray] = []
+    while len(out) < count:
+        n = int(rng.integers(2, 7))
+        kind = len(out) % 3
+        if kind == 2:
+            A = jordan(float(rng.uniform(0.3, 3.0)), n, float(rng.uniform(1.0, 6.0)))
+        else:
+            A = rng.normal(size=(n, n)) + (np.triu(rng.normal(size=(n, n)) * 5, 1) if kind else 0)
+            A = A - (np.linalg.eigvals(A).real.max() + rng.uniform(0.2, 2.0)) * np.eye(n)
+        out.append(A)
+    return out
+
+
+@pytest.mark.parametrize("k", range(9))
+def test_l1_bound_dominates_the_quadrature_and_is_finite(k):
+    A = random_matrices(9)[k]
+    n = A.shape[0]
+    C, G = np.eye(n)[:2], np.eye(n)[:, -2:]  # a 2 x 2 block: the spectral norm matters
+    enc = exact(A[None])
+    d = cm.decay_bounds(enc, search="full")
+    gain = float(cm.l1_gains(enc, G, C, d)[0])
+    ref = l1_quadrature(A, G, C)
+    assert math.isfinite(gain)
+    assert gain >= ref * (1 - QUAD_RTOL)
+    assert gain <= ref * (1 + L1_RTOL)
+    old = float(cm.l1_gains(enc, G, C, d, method="entrywise")[0])
+    assert gain <= old * (1 + 1e-9)  # never looser than the interval powers
+
+
+@pytest.mark.parametrize(("lam", "size", "off"), [(0.5, 5, 4.0), (2.0, 4, 10.0), (1.0, 4, 3.0)])
+def test_jordan_block_in_rotated_coordinates_does_not_wrap(lam, size, off):
+    # A = Q J Q' (Q orthogonal): C exp(A s) G with C = (Q e_1)', G = Q e_k is
+    # [exp(J s)]_{1k} = off^{k-1} s^{k-1} / (k-1)! e^{-l s}, whose integral is off^{k-1} / l^k
+    # (up to the rounding of Q); the interval powers of exp(A h) wrap to 1e14 .. inf here
+    Q, _ = np.linalg.qr(np.random.default_rng(0).normal(size=(size, size)))
+    A = Q @ jordan(lam, size, off) @ Q.T
+    enc = exact(A[None])
+    d = cm.decay_bounds(enc, search="full")
+    C, G = Q[:, :1].T, Q[:, -1:]
+    gain = float(cm.l1_gains(enc, G, C, d)[0])
+    closed = off ** (size - 1) / lam**size
+    assert math.isfinite(gain)
+    assert gain >= l1_quadrature(A, G, C) * (1 - QUAD_RTOL)
+    assert gain >= closed * (1 - 1e-6)
+    assert gain <= closed * (1 + L1_RTOL)
+    old = float(cm.l1_gains(enc, G, C, d, method="entrywise")[0])
+    assert old > 1e6 * gain
+
+
+def test_jordan_block_against_its_closed_form():
+    for lam, size, off in [(1.0, 6, 8.0), (0.5, 5, 4.0)]:
+        A = jordan(lam, size, off)
+        enc = exact(A[None])
+        d = cm.decay_bounds(enc, search="full")
+        C, G = np.eye(size)[:1], np.eye(size)[:, -1:]
+        gain = float(cm.l1_gains(enc, G, C, d)[0])
+        exact_value = Fraction(off) ** (size - 1) / Fraction(lam) ** size
+        assert Fraction(gain) >= exact_value
+        assert gain <= float(exact_value) * (1 + L1_RTOL)
+
+
+def test_optimistic_decay_certificate_is_rejected():
+    A = jordan(1.0, 4, 6.0)
+    enc = exact(A[None])
+    honest = cm.decay_bounds(enc, search="full")
+    liar = dataclasses.replace(honest, M=np.array([1.0]), beta=np.array([-50.0]), P=np.eye(4)[None])
+    G, C = np.eye(4), np.eye(4)
+    assert cm.l1_gains(enc, G, C, liar)[0] == math.inf
+    boast = dataclasses.replace(honest, M=np.array([1.0]), beta=np.array([-50.0]))
+    assert cm.l1_gains(enc, G, C, boast)[0] == cm.l1_gains(enc, G, C, honest)[0]
+
+
+def test_enclosure_radius_is_covered():
+    # a perturbed A inside the enclosure: the bound holds for it too
+    A = jordan(1.0, 3, 3.0)
+    rad = np.full_like(A, 1e-3)
+    enc = Enclosure(A[None], rad[None])
+    d = cm.decay_bounds(enc, search="full")
+    gain = float(cm.l1_gains(enc, np.eye(3), np.eye(3), d)[0])
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        Ap = A + rng.uniform(-1e-3, 1e-3, size=A.shape)
+        assert gain >= l1_quadrature(Ap, np.eye(3), np.eye(3), points=8001) * (1 - QUAD_RTOL)
+
+
+def test_spectral_norm_upper_is_an_upper_bound_and_tight():
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(50, 3, 4))
+    rad = np.full_like(X, 1e-9)
+    up = spectral_norm_upper(Enclosure(X, rad))
+    true = np.linalg.norm(X, 2, axis=(1, 2))
+    assert (up >= true).all()
+    assert (up <= true * (1 + 1e-6)).all()
+    assert (up <= np.linalg.norm(X, "fro", axis=(1, 2)) * (1 + 1e-12)).all()
