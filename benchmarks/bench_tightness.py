@@ -1,4 +1,15 @@
-"""Tightness: certified bound / reachable worst case, per bound, for the 4WS over 5-60 m/s.
+"""Tightness: certified bound / reachable worst case, over random matched plants (and the 4WS).
+
+Default: 30 random matched plants of n = 2..6 (seeded): a third plain random, a third strongly
+non-normal (a large strictly upper part added to A), a third with a user-given L that makes
+-L Bw a Jordan block (when nw >= 2). Per plant, the reachable worst case comes from
+:func:`qfi_opt.worst_case_disturbance` (its ``reachable``), and the ratios printed are
+"before": the bounds with the L1 bound of entrywise interval powers (``method="entrywise"``,
+the closed loop's decay certificate by the Lyapunov equation alone, as before), and "after":
+``certify(..., tight=True)`` (the L1 bound in the Lyapunov norm, :mod:`qfi_opt.l1_bound`).
+The error bound is min(Theorem 1, L1), the state bound min(cascade, ellipsoid, L1).
+
+``--4ws``: the table below for the 4WS over 5-60 m/s.
 
 For z' = F z + G d with ||d|| <= alpha, the reachable worst case of ||C z|| is
 alpha sup_{||c|| = 1} int_0^inf ||G' exp(F' s) C' c|| ds (reached by the input
@@ -23,7 +34,7 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 # Before numpy: importing _common sets OPENBLAS_NUM_THREADS / OMP_NUM_THREADS unless they are set.
-import _common  # noqa: F401
+import _common
 
 # isort: split
 
@@ -59,8 +70,14 @@ def reachable(F: np.ndarray, G: np.ndarray, C: np.ndarray, points: int = 4001) -
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="4 speeds instead of 12")
+    parser.add_argument("--quick", action="store_true", help="fewer plants (8) or speeds (4)")
+    parser.add_argument("--4ws", dest="fws", action="store_true", help="the 4WS table instead")
+    parser.add_argument("--plants", type=int, default=30, help="random plants (default 30)")
     args = parser.parse_args()
+    _common.print_machine()
+    if not args.fws:
+        random_plants(8 if args.quick else args.plants)
+        return
     speeds = np.linspace(5.0, 60.0, 4 if args.quick else 12)
     model = qfi_opt.load_model("four_wheel_steering")
     head = (
@@ -108,6 +125,93 @@ def main() -> None:
         f"{'min':>5} | {arr[:, 0].min():10.4f} {arr[:, 1].min():8.4f} | {arr[:, 2].min():10.3f} "
         f"{arr[:, 3].min():12.3f} {arr[:, 4].min():7.3f} |"
     )
+    if (arr < 1.0 - 2e-3).any():
+        raise SystemExit("a certified bound is below the reachable worst case: UNSOUND")
+
+
+def _plants(count: int, seed: int = 1) -> list[qfi_opt.Design]:
+    """The seeded random matched designs described in the module docstring."""
+    from qfi_opt.plant import check_stabilizable
+
+    rng = np.random.default_rng(seed)
+    out: list[qfi_opt.Design] = []
+    while len(out) < count:
+        n, m = int(rng.integers(2, 7)), int(rng.integers(1, 4))
+        nw = int(rng.integers(1, min(m, n) + 1))
+        A = rng.normal(size=(n, n)) + rng.uniform(-1.5, 1.0) * np.eye(n)
+        if len(out) % 3 == 1:
+            A = A + np.triu(rng.normal(size=(n, n)) * 4.0, 1)
+        B = rng.normal(size=(n, m))
+        Bw = B @ rng.normal(size=(m, nw))
+        p = qfi_opt.LinearPlant(A, B, Bw)
+        if check_stabilizable(p, raise_error=False).value < 0.05:
+            continue
+        if np.linalg.svd(Bw, compute_uv=False)[-1] < 0.05:
+            continue
+        L = None
+        if len(out) % 3 == 2 and nw >= 2:
+            J = -rng.uniform(0.5, 3.0) * np.eye(nw) + np.diag(np.full(nw - 1, rng.uniform(1, 5)), 1)
+            L = -J @ np.linalg.pinv(Bw)  # -L Bw = J
+        out.append(qfi_opt.design(p, Q=np.eye(n), R=np.eye(m), L=L))
+    return out
+
+
+def _before(d: qfi_opt.Design, c: qfi_opt.Certificate) -> tuple[float, float]:
+    """Error and state bound with the entrywise L1 bounds (the closed loop's decay certificate
+    by the Lyapunov equation, as before the Lyapunov-norm bound)."""
+    from qfi_opt.verify import Enclosure, exact
+
+    cm = sys.modules["qfi_opt.certify"]
+    p = d.plant
+    n, nw = p.n, p.nw
+    F = -d.L @ p.Bw
+    Acl = np.block([[p.A + p.B @ d.K, p.B @ d.Kw], [np.zeros((nw, n)), F]])
+    eye = np.eye(nw)
+    Fe = -(exact(d.L) @ exact(p.Bw))
+    Fs = Enclosure(Fe.mid[None], Fe.rad[None])
+    e_l1 = float(cm.l1_gains(Fs, -eye, eye, cm.decay_bounds(Fs), method="entrywise")[0])
+    Ae = exact(Acl[None])
+    G = np.vstack([np.zeros((n, nw)), -eye])
+    C = np.hstack([np.eye(n), np.zeros((n, nw))])
+    dz = cm.decay_bounds(Ae, search="none")
+    x_l1 = float(cm.l1_gains(Ae, G, C, dz, method="entrywise")[0])
+    sb = c.state_bounds
+    return min(c.error_bound, ALPHA * e_l1), min(sb["cascade"], sb["ellipsoid"], ALPHA * x_l1)
+
+
+def random_plants(count: int) -> None:
+    """Print per plant and summary ratios before / after (see the module docstring)."""
+    head = f"{'n':>2} {'nw':>2} {'kind':>9} | {'err before':>10} {'after':>7} | {'x before':>9} {'after':>7}"
+    print(f"certified bound / reachable worst case (alpha = 1), {count} random matched plants")
+    print(head)
+    print("-" * len(head))
+    kinds = ("random", "nonnormal", "jordan L")
+    rows = []
+    for k, d in enumerate(_plants(count)):
+        c = qfi_opt.certify(d, alpha=ALPHA, tight=True)
+        p = d.plant
+        s = -max(
+            np.linalg.eigvals(-d.L @ p.Bw).real.max(), np.linalg.eigvals(p.A + p.B @ d.K).real.max()
+        )
+        T = 40.0 / s
+        re = qfi_opt.worst_case_disturbance(d, alpha=ALPHA, t_final=T, target="error").reachable
+        rx = qfi_opt.worst_case_disturbance(d, alpha=ALPHA, t_final=T, target="state").reachable
+        e_old, x_old = _before(d, c)
+        assert c.error_bound_l1 is not None
+        e_new = min(c.error_bound, c.error_bound_l1)
+        row = (e_old / re, e_new / re, x_old / rx, c.state_bound / rx)
+        rows.append(row)
+        kind = kinds[k % 3] if not (k % 3 == 2 and p.nw < 2) else "random"
+        print(
+            f"{p.n:2d} {p.nw:2d} {kind:>9} | {row[0]:10.4f} {row[1]:7.4f} | {row[2]:9.4f} "
+            f"{row[3]:7.4f}"
+        )
+    arr = np.array(rows)
+    print("-" * len(head))
+    for name, f in (("median", np.median), ("max", np.max), ("min", np.min)):
+        v = f(arr, axis=0)
+        print(f"{name:>15} | {v[0]:10.4f} {v[1]:7.4f} | {v[2]:9.4f} {v[3]:7.4f}")
+    print("targets: state median <= 1.10, max <= 1.30; error max <= 1.30; every ratio >= 1")
     if (arr < 1.0 - 2e-3).any():
         raise SystemExit("a certified bound is below the reachable worst case: UNSOUND")
 
