@@ -39,6 +39,7 @@ import _common
 # isort: split
 
 import argparse
+import math
 
 import numpy as np
 import scipy.integrate
@@ -156,9 +157,9 @@ def _plants(count: int, seed: int = 1) -> list[qfi_opt.Design]:
     return out
 
 
-def _before(d: qfi_opt.Design, c: qfi_opt.Certificate) -> tuple[float, float]:
+def _before(d: qfi_opt.Design, c: qfi_opt.Certificate) -> tuple[float, float, float]:
     """Error and state bound with the entrywise L1 bounds (the closed loop's decay certificate
-    by the Lyapunov equation, as before the Lyapunov-norm bound)."""
+    by the Lyapunov equation, as before the Lyapunov-norm bound), and that state L1 bound."""
     from qfi_opt.verify import Enclosure, exact
 
     cm = sys.modules["qfi_opt.certify"]
@@ -176,7 +177,8 @@ def _before(d: qfi_opt.Design, c: qfi_opt.Certificate) -> tuple[float, float]:
     dz = cm.decay_bounds(Ae, search="none")
     x_l1 = float(cm.l1_gains(Ae, G, C, dz, method="entrywise")[0])
     sb = c.state_bounds
-    return min(c.error_bound, ALPHA * e_l1), min(sb["cascade"], sb["ellipsoid"], ALPHA * x_l1)
+    state = min(sb["cascade"], sb["ellipsoid"], ALPHA * x_l1)
+    return min(c.error_bound, ALPHA * e_l1), state, x_l1
 
 
 def random_plants(count: int) -> None:
@@ -187,6 +189,7 @@ def random_plants(count: int) -> None:
     print("-" * len(head))
     kinds = ("random", "nonnormal", "jordan L")
     rows = []
+    wrapped = [0, 0]  # state L1 bounds inf or above 1e3 x the worst case: before, after
     for k, d in enumerate(_plants(count)):
         c = qfi_opt.certify(d, alpha=ALPHA, tight=True)
         p = d.plant
@@ -196,7 +199,9 @@ def random_plants(count: int) -> None:
         T = 40.0 / s
         re = qfi_opt.worst_case_disturbance(d, alpha=ALPHA, t_final=T, target="error").reachable
         rx = qfi_opt.worst_case_disturbance(d, alpha=ALPHA, t_final=T, target="state").reachable
-        e_old, x_old = _before(d, c)
+        e_old, x_old, l1_old = _before(d, c)
+        wrapped[0] += not (math.isfinite(l1_old) and l1_old < 1e3 * rx)
+        wrapped[1] += not (math.isfinite(c.state_bounds["l1"]) and c.state_bounds["l1"] < 1e3 * rx)
         assert c.error_bound_l1 is not None
         e_new = min(c.error_bound, c.error_bound_l1)
         row = (e_old / re, e_new / re, x_old / rx, c.state_bound / rx)
@@ -211,6 +216,7 @@ def random_plants(count: int) -> None:
     for name, f in (("median", np.median), ("max", np.max), ("min", np.min)):
         v = f(arr, axis=0)
         print(f"{name:>15} | {v[0]:10.4f} {v[1]:7.4f} | {v[2]:9.4f} {v[3]:7.4f}")
+    print(f"state L1 bound inf or > 1e3 x the worst case: before {wrapped[0]}, after {wrapped[1]}")
     print("targets: state median <= 1.10, max <= 1.30; error max <= 1.30; every ratio >= 1")
     if (arr < 1.0 - 2e-3).any():
         raise SystemExit("a certified bound is below the reachable worst case: UNSOUND")
