@@ -63,6 +63,8 @@ H_RATE = 0.05
 #: of the integral so far (or at the horizon T where M e^{beta T} = 1e-4).
 CHUNK = 200
 TAIL_RTOL = 1e-4
+#: ... or once a chunk improves its bound (sum so far + tail) by less than this, relatively.
+STALL_RTOL = 1e-6
 
 
 @dataclass
@@ -110,7 +112,7 @@ def _chunk(
             eps = (contract * eps + M * (norm2_upper(Phi) * delta + rho) * _UP) * _UP + TINY
         Phi = prod.mid
     nrm = {k: spectral_norm_upper(_stack(v)) for k, v in parts.items()}
-    nC, nG = float(norm2_upper(C)), float(norm2_upper(G))
+    nC, nG = _norm(C), _norm(G)
     with np.errstate(all="ignore"):
         a = norm2_upper(A)
         hk = h[:, None]
@@ -123,6 +125,11 @@ def _chunk(
     return _State(Phi, eps, total * _UP)
 
 
+def _norm(X: Array) -> float:
+    """A proven upper bound on ||X||_2 of a float matrix."""
+    return float(spectral_norm_upper(exact(np.asarray(X, dtype=np.float64))))
+
+
 def _stack(parts: list[Enclosure]) -> Enclosure:
     return Enclosure(np.stack([p.mid for p in parts], 1), np.stack([p.rad for p in parts], 1))
 
@@ -133,7 +140,7 @@ def _tail(st: _State, C: Array, G: Array, M: Array, beta: Array, P: Array) -> Ar
     ||y||_P and ||C y|| <= ||C|| ||y||_P / sqrt(lambda_min(P)),
     ||C|| (sqrt(lambda_max(G'Phi'P Phi G)) + eps sqrt(lambda_max(P)) ||G||) / sqrt(lambda_min(P))
     / |beta| (which keeps the direction of Phi G relative to P)."""
-    nC, nG = float(norm2_upper(C)), float(norm2_upper(G))
+    nC, nG = _norm(C), _norm(G)
     with np.errstate(all="ignore"):
         end = norm2_upper(exact(st.phi) @ exact(G)) + M * st.eps * nG
         plain = nC * M / np.abs(beta) * end * _UP * _UP
@@ -173,8 +180,9 @@ def l1_lyapunov(
       tau -> ||Y0 + tau Y1|| is convex, so its integral is below the trapezoid.
 
     From t on, the rest is at most ||C|| M / |beta| (||Phi G|| + M eps ||G||) (any t: this holds
-    whenever the sum stops); each instance stops once that is below TAIL_RTOL of its sum, at T,
-    or after ``max_steps``. inf where a figure is not finite.
+    whenever the sum stops, and the smallest is kept); each instance stops once that is below
+    TAIL_RTOL of its sum, when a chunk improves the bound by less than STALL_RTOL, at T, or
+    after ``max_steps``. inf where a figure is not finite.
     """
     from .certify import _expm_step, _inf_norm_upper
 
@@ -196,9 +204,10 @@ def l1_lyapunov(
         done_steps += k
         with np.errstate(all="ignore"):
             res = (st.total + _tail(st, C, G, M[act], beta[act], P[act])) * (1 + 1e-12)
+        stall = res >= out[act] * (1.0 - STALL_RTOL)  # a stiff loop: the tail shrinks slowly
+        out[act] = np.minimum(out[act], res)  # every (sum so far + tail) is a bound
         stop = (res <= st.total * (1 + TAIL_RTOL)) | (done_steps * h[act] >= T[act])
-        stop |= ~np.isfinite(res) | (done_steps >= max_steps)
-        out[act[stop]] = res[stop]
+        stop |= ~np.isfinite(res) | (done_steps >= max_steps) | stall
         keep = ~stop
         act = act[keep]
         st = _State(st.phi[keep], st.eps[keep], st.total[keep])

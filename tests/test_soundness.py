@@ -308,8 +308,10 @@ def test_a_lyapunov_matrix_for_the_wrong_plant_is_rejected():
     assert cand.beta[0] >= np.linalg.eigvals(F_bad).real.max() - 1e-12
 
 
-def test_a_stiff_loop_gets_no_l1_bound_instead_of_an_endless_computation():
-    """||A|| T of 1e8 would need ~1e8 enclosure steps: the L1 bound is refused (inf), quickly."""
+def test_a_stiff_loop_gets_a_sound_l1_bound_without_an_endless_computation():
+    """||A|| T of 1e8 would need ~1e8 enclosure steps: the entrywise L1 bound is refused (inf);
+    the Lyapunov-norm one stops once its tail stops shrinking, and still holds:
+    int ||exp(F s)|| ds = int e^{-1e-3 s} ds = 1000 for F = diag(-1e-3, -1e4)."""
     import time
 
     from qfi_opt.certify import decay_bounds, l1_gains
@@ -317,7 +319,9 @@ def test_a_stiff_loop_gets_no_l1_bound_instead_of_an_endless_computation():
 
     F = np.diag([-1e-3, -1e4])
     enc = exact(F[None])
+    d = decay_bounds(enc, search="none")
     t0 = time.perf_counter()
-    gain = l1_gains(enc, np.eye(2), np.eye(2), decay_bounds(enc, search="none"))
-    assert gain[0] == math.inf
+    assert l1_gains(enc, np.eye(2), np.eye(2), d, method="entrywise")[0] == math.inf
+    gain = float(l1_gains(enc, np.eye(2), np.eye(2), d)[0])
+    assert 1000.0 <= gain <= 1000.0 * (1 + 1e-3)
     assert time.perf_counter() - t0 < 5.0
