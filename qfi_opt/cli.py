@@ -7,28 +7,45 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
-import numpy as np
+from . import __version__, resources
+from .cli_run import EXIT_USAGE
+from .errors import InputError, QfiError
 
-from . import __version__
-from .certify import Certificate, certify
-from .design import Design, design, sign_convention, signed_gain
-from .errors import InputError, QfiError, interface
-from .output import jsonable
-from .symbolic import builtin_models, load_model
+if TYPE_CHECKING:  # the heavy modules are imported by the commands that use them
+    import numpy as np
 
-EXIT_USAGE = 2
+    from .certify import Certificate
+    from .design import Design
+
+
+def builtin_models() -> list[str]:
+    """The built-in models' names, read without loading CasADi (for --help)."""
+    import importlib
+    import pkgutil
+
+    try:
+        package = importlib.import_module("qfi_opt.models")
+    except ImportError:
+        from .symbolic import builtin_models as names
+
+        return names()
+    return sorted(m.name for m in pkgutil.iter_modules(package.__path__) if m.name[0] != "_")
 
 
 class _Parser(argparse.ArgumentParser):
     """An argument parser whose errors are one line on stderr and exit status 2."""
 
     def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
+        from .cli_run import one_line
+
+        self.exit(EXIT_USAGE, one_line(f"{self.prog}: error: {message} (see --help)") + "\n")
 
 
 def _parse_set(items: Sequence[str]) -> dict[str, float]:
@@ -46,6 +63,8 @@ def _parse_set(items: Sequence[str]) -> dict[str, float]:
 
 def _parse_matrix(text: str, name: str) -> list[list[float]]:
     """A matrix option: rows split by ';', entries by ',' ("1,0;0,2"), or "diag:1,2"."""
+    import numpy as np
+
     form = "write a matrix as 1,0;0,2 (rows split by ';') or a diagonal as diag:1,2"
     body = text.strip()
     diagonal = body.lower().startswith("diag:")
@@ -64,6 +83,10 @@ def _parse_matrix(text: str, name: str) -> list[list[float]]:
 
 def _matrix_options(args: argparse.Namespace, *names: str) -> dict[str, Any]:
     """The matrix options among ``names`` that were given, parsed (the K in --sign's convention)."""
+    import numpy as np
+
+    from .design import signed_gain
+
     out: dict[str, Any] = {}
     for name in names:
         text = getattr(args, name, None)
@@ -236,13 +259,43 @@ def _add_range_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_simulate_args(p: argparse.ArgumentParser) -> None:
+    """--simulate, --t-final and --dt of ``sweep``."""
+    p.add_argument(
+        "--simulate",
+        metavar="SPEC",
+        help="also simulate every grid speed under this disturbance (the forms of `simulate "
+        "--disturbance`, e.g. crosswind:vw=10,gust=2,t0=1) and write peaks.csv: per speed "
+        "max ||x||, max ||e|| and the envelope ratios (bounded memory at any grid size)",
+    )
+    p.add_argument("--t-final", type=float, default=10.0, help="with --simulate: time [s] (10)")
+    p.add_argument("--dt", type=float, default=0.01, help="with --simulate: output interval (0.01)")
+
+
 def _add_out_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
     p.add_argument("--force", action="store_true", help="replace an existing output folder")
 
 
-def _design(args: argparse.Namespace) -> Design:
-    plant = load_model(args.model, **_parse_set(args.set)).linearize()
+def _add_quiet_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress bar (there is none unless stderr is a terminal)",
+    )
+
+
+def _plant(args: argparse.Namespace) -> Any:
+    """The linear plant of MODEL and --set."""
+    from .symbolic import load_model
+
+    return load_model(args.model, **_parse_set(args.set)).linearize()
+
+
+def _design(args: argparse.Namespace, plant: Any = None) -> Design:
+    from .design import design
+
+    plant = _plant(args) if plant is None else plant
     return design(
         plant,
         **_matrix_options(args, "Q", "R", "K", "L"),
@@ -255,6 +308,8 @@ def _design(args: argparse.Namespace) -> Design:
 
 
 def _fmt(M: Any) -> str:
+    import numpy as np
+
     arr = np.atleast_2d(np.asarray(M, dtype=float))
     rows = ["[" + ", ".join(f"{v: .6g}" for v in row) + "]" for row in arr]
     return "[" + ", ".join(rows) + "]"
@@ -262,6 +317,10 @@ def _fmt(M: Any) -> str:
 
 def _signed(data: dict[str, Any], sign: str) -> dict[str, Any]:
     """A summary's K in convention ``sign``, with the convention beside it."""
+    import numpy as np
+
+    from .design import sign_convention, signed_gain
+
     out = dict(data)
     out["K"] = signed_gain(np.array(data["K"]), sign).tolist()
     out["K_convention"] = sign_convention(sign)
@@ -269,6 +328,8 @@ def _signed(data: dict[str, Any], sign: str) -> dict[str, Any]:
 
 
 def _design_text(d: Design, sign: str = "paper") -> list[str]:
+    from .design import sign_convention, signed_gain
+
     p = d.plant
     params = ", ".join(f"{k}={v:g}" for k, v in p.parameters.items())
     lines = [f"model      {p.name}" + (f" ({params})" if params else "")]
@@ -302,6 +363,8 @@ def _certificate_text(c: Certificate, sign: str = "paper") -> list[str]:
 
 
 def _cmd_design(args: argparse.Namespace) -> int:
+    from .output import jsonable
+
     d = _design(args)
     if args.json:
         print(json.dumps(jsonable(_signed(d.summary(), args.sign)), indent=1))
@@ -311,7 +374,13 @@ def _cmd_design(args: argparse.Namespace) -> int:
 
 
 def _cmd_certify(args: argparse.Namespace) -> int:
-    d = _design(args)
+    from .certify import certify
+    from .output import jsonable
+
+    _check_lmi_size(args.model)  # before the plant file is loaded
+    plant = _plant(args)
+    _check_lmi_size(plant)
+    d = _design(args, plant)
     if args.dt_controller is not None:
         return _certify_sampled(args, d)
     c = certify(d, alpha=args.alpha, w_max=args.w_max)
@@ -329,16 +398,41 @@ def _parse_vector(text: str, name: str) -> list[float]:
         raise QfiError(f"{name} must be comma-separated numbers, e.g. 0,0; got {text!r}") from None
 
 
+def _trajectory_csv(runs: dict[str, Any], plant: Any) -> str:
+    """trajectory.csv of simulate: one row per law and time, %.17g numbers."""
+    import numpy as np
+
+    names_w = list(plant.disturbance_names)
+    header = ["law", "t", *plant.state_names, *plant.input_names, *names_w]
+    header += [f"{w}_hat" for w in names_w] + [f"e_{w}" for w in names_w]
+    lines = [",".join(header)]
+    for law, tr in runs.items():
+        data = np.hstack([tr.t[:, None], tr.x, tr.u, tr.w, tr.w_hat, tr.e])
+        lines += [law + "," + ",".join(f"{v:.17g}" for v in row) for row in data]
+    return "\n".join(lines) + "\n"
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    _check_samples_file(args.disturbance)  # these two before the heavy imports
+    if args.dt_controller is None:
+        dt = args.dt if args.dt is not None else args.t_final / 1000.0
+        _check_simulation_size(args.t_final, dt, _SMALLEST, 2, "shorten --t-final or raise --dt")
+    from .certify import certify
+    from .design import sign_convention, signed_gain
     from .disturbances import parse_disturbance
     from .figures import plot_responses
     from .output import atomic_dir, check_target, write_json
     from .simulate import simulate
 
     check_target(args.out, force=args.force)
-    d = _design(args)
-    plant = d.plant
+    plant = _plant(args)
+    if args.dt_controller is None:
+        dt = args.dt if args.dt is not None else args.t_final / 1000.0
+        _check_simulation_size(args.t_final, dt, plant, 2, "shorten --t-final or raise --dt")
     dist = parse_disturbance(args.disturbance, plant)
+    if getattr(dist, "alpha", None) is not None:  # the check certifies the design
+        _check_lmi_size(plant)
+    d = _design(args, plant)
     x0 = _parse_vector(args.x0, "--x0") if args.x0 else [0.0] * plant.n
     if args.dt_controller is not None:
         return _simulate_sampled(args, d, dist, x0)
@@ -357,20 +451,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             check = runs["qfi"].check(certify(d, alpha=alpha, w_max=args.w_max)).as_dict()
         names_x, names_u = list(plant.state_names), list(plant.input_names)
         names_w = list(plant.disturbance_names)
-        header = [
-            "law",
-            "t",
-            *names_x,
-            *names_u,
-            *[f"{w}" for w in names_w],
-            *[f"{w}_hat" for w in names_w],
-            *[f"e_{w}" for w in names_w],
-        ]
-        lines = [",".join(header)]
-        for law, tr in runs.items():
-            data = np.hstack([tr.t[:, None], tr.x, tr.u, tr.w, tr.w_hat, tr.e])
-            lines += [law + "," + ",".join(f"{v:.17g}" for v in row) for row in data]
-        (tmp / "trajectory.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+        (tmp / "trajectory.csv").write_text(_trajectory_csv(runs, plant), encoding="utf-8")
         write_json(
             tmp / "trajectory.json",
             {
@@ -408,7 +489,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _certify_sampled(args: argparse.Namespace, d: Design) -> int:
     """certify --dt-controller: the sampled controller's certificate on the continuous plant."""
+    from .certify import certify
     from .discrete import discretize
+    from .output import jsonable
 
     c = certify(discretize(d, dt=args.dt_controller), alpha=args.alpha, w_max=args.w_max)
     if args.json:
@@ -431,6 +514,8 @@ def _certify_sampled(args: argparse.Namespace, d: Design) -> int:
 
 def _limits(args: argparse.Namespace) -> Any:
     """--u-max / --rate-max as qfi_opt.Limits (None without either)."""
+    import numpy as np
+
     from .limits import Limits
 
     if args.u_max is None and args.rate_max is None:
@@ -453,14 +538,20 @@ def _add_limit_args(p: argparse.ArgumentParser) -> None:
 
 def _simulate_sampled(args: argparse.Namespace, d: Design, dist: Any, x0: list[float]) -> int:
     """simulate --dt-controller: the sampled controller on the model's own (nonlinear) f."""
+    import numpy as np
+
+    from .certify import certify
     from .discrete import discretize
     from .discrete.figures import plot_sampled
     from .discrete.simulate import simulate_sampled
     from .output import atomic_dir, write_json
 
     h = args.dt_controller
-    dd = discretize(d, dt=h, limits=_limits(args))
     substeps = max(1, round(h / args.dt)) if args.dt is not None else 10
+    if h > 0 and args.t_final > 0:
+        how = f"--t-final {args.t_final:g}, {substeps} steps per --dt-controller {h:g}"
+        _check_simulation_size(args.t_final, h / substeps, d.plant, 1, "shorten --t-final", how)
+    dd = discretize(d, dt=h, limits=_limits(args))
     tr = simulate_sampled(dd, x0=x0, w=dist, t_final=args.t_final, substeps=substeps)
     alpha = getattr(dist, "alpha", None)
     cert = certify(dd, alpha=alpha, w_max=args.w_max) if alpha is not None else None
@@ -510,7 +601,8 @@ def _simulate_sampled(args: argparse.Namespace, d: Design, dist: Any, x0: list[f
 def _cmd_codegen(args: argparse.Namespace) -> int:
     from .codegen import codegen
     from .discrete import discretize
-    from .output import check_target
+    from .output import check_target, jsonable
+    from .symbolic import load_model
 
     check_target(args.out, force=args.force)
     if args.speeds is not None:
@@ -565,45 +657,97 @@ def _parse_speeds(text: str) -> np.ndarray:
         start, stop, count = float(parts[0]), float(parts[1]), int(parts[2])
     except ValueError:
         raise QfiError(f"--speeds expects START:STOP:N, e.g. 5:60:56; got {text!r}") from None
+    if not (math.isfinite(start) and math.isfinite(stop)):
+        raise QfiError(f"--speeds needs a finite START and STOP; got {text!r}")
     if count < 2 or not stop > start:
         raise QfiError(f"--speeds needs STOP > START and N >= 2; got {text!r}")
+    resources.require(
+        resources.sweep_bytes(count),
+        f"--speeds {text} ({count} speeds)",
+        f"ask for at most {resources.most_speeds()} speeds",
+    )
+    import numpy as np
+
     return np.linspace(start, stop, count)
 
 
-class _Progress:
-    """A one-line progress bar on stderr (only when stderr is a terminal or the sweep is long)."""
-
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
-
-    def __call__(self, fraction: float, stage: str) -> None:
-        if not self.enabled:
-            return
-        width = 30
-        done = round(width * fraction)
-        end = "\n" if fraction >= 1.0 else ""
-        sys.stderr.write(
-            f"\rsweep [{'#' * done}{'.' * (width - done)}] {fraction:4.0%} {stage:<26}{end}"
+def _check_samples_file(spec: str) -> None:
+    """--disturbance samples:FILE: a regular file of a size that fits (not /dev/zero, a FIFO)."""
+    kind, _, rest = spec.partition(":")
+    if kind.strip().lower() != "samples" or not rest.strip():
+        return
+    path = Path(rest.strip())
+    if path.exists() and not path.is_file():
+        raise InputError(
+            f"--disturbance samples:{rest.strip()}: {path} is not a regular file; give a CSV "
+            "file of samples (columns t, w1, ...)"
         )
-        sys.stderr.flush()
+    if path.is_file():
+        size = path.stat().st_size
+        resources.require(
+            resources.file_bytes(size),
+            f"the samples file {path} ({resources.format_bytes(size)})",
+            "give fewer samples",
+        )
 
 
-def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .figures import plot_bounds, plot_gains
-    from .interop import check_file_target, schedule_csv_text, schedule_to_mat
-    from .output import atomic_dir, check_target, write_json
+def _check_lmi_size(plant: Any) -> None:
+    """Refuse a plant whose state LMIs (the certificate's (M0, beta0)) cannot fit in memory;
+    ``plant`` is a plant or a model (with ``n``), or a plant file's path (peeked at)."""
+    n = plant.n if hasattr(plant, "n") else _states_of_file(plant)
+    if n is None:
+        return
+    resources.require(
+        resources.state_lmi_bytes(n),
+        f"certifying a {n}-state plant (an LMI in its {n} x {n} matrix P)",
+        "reduce the model (e.g. a balanced truncation) before certifying it",
+    )
+
+
+def _states_of_file(model: str) -> int | None:
+    """The number of rows of A in a .json/.toml plant file (None for anything else: the
+    loader names what is wrong), read before the file is loaded as a model."""
+    import tomllib
+
+    path = Path(model)
+    if path.suffix.lower() not in (".json", ".toml") or not path.is_file():
+        return None
+    try:
+        text = path.read_text(encoding="utf-8")
+        data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
+    except (OSError, ValueError, RecursionError):
+        return None
+    rows = data.get("A") if isinstance(data, dict) else None
+    return len(rows) if isinstance(rows, list) and rows else None
+
+
+#: the sizes of the smallest plant (n = m = nw = 1), for a bound before the model is loaded
+_SMALLEST = argparse.Namespace(n=1, m=1, nw=1)
+
+
+def _check_simulation_size(
+    t_final: Any, dt: Any, plant: Any, runs: int, fix: str, how: str | None = None
+) -> None:
+    """Refuse a simulation whose trajectories cannot fit in memory (before it starts)."""
+    try:
+        samples = float(t_final) / float(dt) + 1.0
+    except (TypeError, ValueError, ZeroDivisionError):
+        return  # the simulation's own checks name what is wrong
+    if not (math.isfinite(samples) and samples > 0):
+        return
+    values = 1 + plant.n + plant.m + 3 * plant.nw
+    resources.require(
+        resources.simulation_bytes(samples, values, runs),
+        f"a simulation of {samples:.3g} samples ({how or f'--t-final {t_final:g} / --dt {dt:g}'})"
+        + (f" at {runs} speeds" if runs > 2 else ""),
+        fix,
+    )
+
+
+def _schedule_for_sweep(args: argparse.Namespace, model: Any, speeds: Any, progress: Any) -> Any:
     from .schedule import schedule
 
-    check_target(args.out, force=args.force)
-    mat_inside = (
-        args.mat is not None and Path(args.mat).resolve().parent == Path(args.out).resolve()
-    )
-    if args.mat is not None and not mat_inside:
-        check_file_target(args.mat, force=args.force)
-    speeds = _parse_speeds(args.speeds)
-    model = load_model(args.model, **_parse_set(args.set))
-    progress = _Progress(sys.stderr.isatty() or speeds.size >= 200)
-    s = schedule(
+    return schedule(
         model,
         args.parameter,
         speeds,
@@ -615,6 +759,32 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         **_schedule_options(args),
         **_robust_options(args),
     )
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    speeds = _parse_speeds(args.speeds)  # refused before the heavy imports when too large
+    import numpy as np
+
+    from .design import sign_convention, signed_gain
+    from .figures import plot_bounds, plot_gains
+    from .interop import check_file_target, schedule_csv_text, schedule_to_mat
+    from .output import atomic_dir, check_target, write_json
+    from .progress import Progress
+    from .symbolic import load_model
+
+    check_target(args.out, force=args.force)
+    mat_inside = (
+        args.mat is not None and Path(args.mat).resolve().parent == Path(args.out).resolve()
+    )
+    if args.mat is not None and not mat_inside:
+        check_file_target(args.mat, force=args.force)
+    _check_lmi_size(args.model)  # before the plant file is loaded
+    model = load_model(args.model, **_parse_set(args.set))
+    _check_lmi_size(model)
+    if args.simulate is not None:
+        _check_simulate(model, args, speeds)
+    with Progress("sweep", quiet=args.quiet) as progress:
+        s = _schedule_for_sweep(args, model, speeds, progress)
     rows = s.table()
     with atomic_dir(args.out, force=args.force) as tmp:
         text = schedule_csv_text(s, sign=args.sign)
@@ -646,6 +816,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         )
         plot_gains(s, tmp / "gains.png")
         plot_bounds(s, tmp / "bounds.png")
+        sim_note = "" if args.simulate is None else _write_peaks(s, args, tmp)
         if args.mat is not None:
             mat = tmp / Path(args.mat).name if mat_inside else args.mat
             schedule_to_mat(s, mat, sign=args.sign, force=args.force)
@@ -657,25 +828,63 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     )
     print(f"{model.name}: {speeds.size} speeds, {verdict}")
     mat_note = "" if args.mat is None else f", {args.mat} (gains for MATLAB, K in {args.sign} sign)"
-    print(f"wrote {args.out}/sweep.csv, sweep.json, gains.png, bounds.png{mat_note}")
+    peaks_file = "" if args.simulate is None else ", peaks.csv"
+    print(f"wrote {args.out}/sweep.csv, sweep.json, gains.png, bounds.png{peaks_file}{mat_note}")
+    if sim_note:
+        print(sim_note)
     return 0 if s.certified else 1
 
 
-def _cmd_report(args: argparse.Namespace) -> int:
-    import signal
+def _check_simulate(model: Any, args: argparse.Namespace, speeds: np.ndarray) -> None:
+    """--simulate: the spec and the time grid checked before the sweep starts."""
+    from .disturbances import parse_disturbance
+    from .simulate import output_grid
 
+    output_grid(args.t_final, args.dt, whole_steps=True)
+    parse_disturbance(args.simulate, model.linearize(**{args.parameter: float(speeds[0])}))
+
+
+def _write_peaks(s: Any, args: argparse.Namespace, tmp: Path) -> str:
+    """--simulate: keep="peaks" at every grid speed into peaks.csv; the summary line."""
+    import csv
+
+    import numpy as np
+
+    from .sweep import simulate_batch
+
+    pk = simulate_batch(
+        s, v=s.grid, x0=np.zeros(s.model.n), w=args.simulate, t_final=args.t_final,
+        dt=args.dt, keep="peaks", alpha=args.alpha,
+    )  # fmt: skip
+    cols = pk.as_columns()
+    with open(tmp / "peaks.csv", "w", encoding="utf-8", newline="") as fh:
+        out = csv.writer(fh, lineterminator="\n")
+        out.writerow(list(cols))
+        out.writerows([[f"{x:.17g}" for x in row] for row in zip(*cols.values(), strict=True)])
+    worst = float(np.nanmax(pk.error_ratio)) if np.isfinite(pk.error_ratio).any() else math.nan
+    return (
+        f"simulated ({args.simulate}, x0 = 0, {pk.samples} samples): max ||x|| "
+        f"{pk.peak_x.max():.4g}, max ||e|| {pk.peak_e.max():.4g}, worst ||e|| / envelope "
+        f"{worst:.3g}"
+    )
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    speeds = _parse_speeds(args.speeds)  # refused before the heavy imports when too large
+    _check_samples_file(args.disturbance)
+    fix = "shorten --t-final, raise --dt or use fewer speeds"
+    _check_simulation_size(args.t_final, args.dt, _SMALLEST, speeds.size + 3, fix)
     from .output import check_target
+    from .progress import Progress
     from .report import report
+    from .symbolic import load_model
 
     check_target(args.out, force=args.force)
-    speeds = _parse_speeds(args.speeds)
-    progress = _Progress(sys.stderr.isatty())
-
-    def _terminate(signum: int, frame: Any) -> NoReturn:
-        raise SystemExit(128 + signum)  # unwinds through atomic_dir, which removes its temp folder
-
-    previous = signal.signal(signal.SIGTERM, _terminate)
-    try:
+    _check_lmi_size(args.model)  # before the plant file is loaded
+    model = load_model(args.model, **_parse_set(args.set))
+    _check_lmi_size(model)
+    _check_simulation_size(args.t_final, args.dt, model, speeds.size + 3, fix)
+    with Progress("report", quiet=args.quiet) as progress:
         r = report(
             args.model,
             speeds,
@@ -693,8 +902,6 @@ def _cmd_report(args: argparse.Namespace) -> int:
             **_schedule_options(args),
             **_robust_options(args),
         )
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     line = r.verdict + (f": {r.reason}" if r.reason else "")
     print(f"{r.data['metadata']['model']['name']}: {speeds.size} speeds, {line}")
     sim = r.data["simulation"]
@@ -808,10 +1015,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="also write v, K, Kw, L and the certified figures as a MATLAB .mat file (replaced "
         "only with --force; K in --sign's convention)",
     )
+    _add_simulate_args(p)
     _add_sign_arg(p)
     _add_design_args(p, single=False)
     _add_robust_args(p)
     _add_out_args(p)
+    _add_quiet_arg(p)
     p.set_defaults(func=_cmd_sweep)
     p = sub.add_parser(
         "report", help="certification report over a speed range: report.html, certificate.json"
@@ -836,6 +1045,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_design_args(p, single=False)
     _add_robust_args(p)
     _add_out_args(p)
+    _add_quiet_arg(p)
     p.set_defaults(func=_cmd_report)
     p = sub.add_parser("reproduce", help="reproduce the paper's Figs. 2, 3, 5 and its numbers")
     p.add_argument("--dt", type=float, default=0.01, help="output interval of the simulations [s]")
@@ -844,17 +1054,86 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; returns the exit status."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+#: the largest magnitude of a number on the command line: its square (alpha^2 in the state
+#: envelope, v^2 in a model) must stay finite in double precision (about 1.8e308)
+LARGEST = 1e150
+
+
+def _number(text: str) -> float | None:
     try:
-        with interface("cli"):  # messages name --options, not Python keywords
-            return int(args.func(args))
-    except QfiError as exc:
-        print("qfi-opt: error: " + " ".join(str(exc).split()), file=sys.stderr)
-        return EXIT_USAGE
+        return float(text)
+    except ValueError:
+        return None  # not a number: the option's own check names it
+
+
+def _check_magnitudes(args: argparse.Namespace) -> None:
+    """Refuse numbers whose squares overflow (--alpha 1e160, --set v=1e300) before any work."""
+    given = [(f"--{k.replace('_', '-')}", getattr(args, k, None)) for k in ("alpha", "w_max")]
+    given += [(f"--set {k}", v) for k, v in _parse_set(getattr(args, "set", None) or []).items()]
+    given += [(f"--x0 {v}", _number(v)) for v in (getattr(args, "x0", None) or "").split(",")]
+    spec = getattr(args, "disturbance", None) or ""
+    if not spec.lower().startswith("samples:"):  # a spec's numbers, e.g. ramp:slope=1e308
+        parts = spec.partition(":")[2].split(",")
+        given += [(f"--disturbance {spec}", _number(p.partition("=")[2] or p)) for p in parts]
+    for name, value in given:
+        if isinstance(value, float) and math.isfinite(value) and abs(value) > LARGEST:
+            raise InputError(
+                f"{name}: {value:g} is too large to compute with (its square overflows double "
+                f"precision); give a magnitude of at most {LARGEST:g}, or change the units"
+            )
+
+
+def _run(args: argparse.Namespace) -> int:
+    """The command; a writing one inside the claim of its --out (a second run for it fails)."""
+    _check_magnitudes(args)
+    if getattr(args, "out", None) is None:
+        return int(args.func(args))
+    from .output import claimed
+
+    with claimed(args.out, force=args.force) as claim:
+        args.claim = claim
+        return int(args.func(args))
+
+
+def _written(args: argparse.Namespace) -> str | None:
+    claim = getattr(args, "claim", None)
+    return args.out if claim is not None and claim.committed else None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0, 1 a claim did not verify, 2 an error,
+    130/143 interrupted)."""
+    from .cli_run import run_command
+
+    args = argparse.Namespace(command="qfi-opt")
+
+    def parse() -> int:
+        nonlocal args
+        args = build_parser().parse_args(argv)
+        return 0
+
+    code = run_command("qfi-opt", parse, swallow=False)  # --help into a closed pipe is one line too
+    if code != 0 or not hasattr(args, "func"):
+        return code
+    return run_command(args.command, lambda: _run(args), lambda: _written(args))
+
+
+def run() -> NoReturn:
+    """The ``qfi-opt`` program: :func:`main`, then exit with its status.
+
+    An interrupted run ends with ``os._exit(128 + signal)`` once its line is out: an interrupt
+    that landed inside a C extension's module initialisation makes the interpreter re-raise
+    SIGINT at exit (status -2 instead of 130) although the run handled it.
+    """
+    code = main()
+    if code >= 128:
+        try:
+            sys.stdout.flush()
+        except (OSError, ValueError):
+            pass
+        os._exit(code)
+    sys.exit(code)
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    run()

@@ -501,6 +501,34 @@ def crosswind(
     return Constant(amp, label=label)
 
 
+def _settings(spec: str, rest: str) -> dict[str, float]:
+    """The NAME=NUMBER settings of a disturbance spec (one bare number is the amplitude); a
+    setting given twice or several amplitudes are refused, not guessed."""
+    args: dict[str, float] = {}
+    positional: list[float] = []
+    for item in filter(None, (s.strip() for s in rest.split(","))):
+        key, sep, val = item.partition("=")
+        name = key.strip().lower()
+        try:
+            number = float(val if sep else key)
+        except ValueError:
+            raise InputError(f"disturbance {spec!r}: {item!r} is not NAME=NUMBER") from None
+        if sep and name in args:
+            raise InputError(f"disturbance {spec!r} gives {name} twice; give each setting once")
+        if sep:
+            args[name] = number
+        else:
+            positional.append(number)
+    if len(positional) > 1 or (positional and "amp" in args):
+        raise InputError(
+            f"disturbance {spec!r} gives the amplitude {len(positional) + ('amp' in args)} "
+            f"times; give one number (e.g. constant:1) or NAME=NUMBER settings"
+        )
+    if positional:
+        args["amp"] = positional[0]
+    return args
+
+
 def parse_disturbance(spec: str, plant: Any) -> AnyDisturbance:
     """Parse a command-line disturbance, e.g. ``constant:5``, ``step:amp=1,t0=1,rise=0.5``,
     ``ramp:slope=0.1``, ``sin:amp=1,omega=2``, ``gust:amp=1,t0=1,duration=2``,
@@ -519,19 +547,7 @@ def parse_disturbance(spec: str, plant: Any) -> AnyDisturbance:
                 f"sample file {rest!r} needs {nw + 1} columns (t, w1..w{nw}); got {data.shape[1]}"
             )
         return Samples(data[:, 0], data[:, 1:], label=f"samples {rest}")
-    args: dict[str, float] = {}
-    positional: list[float] = []
-    for item in filter(None, (s.strip() for s in rest.split(","))):
-        key, sep, val = item.partition("=")
-        try:
-            if sep:
-                args[key.strip().lower()] = float(val)
-            else:
-                positional.append(float(key))
-        except ValueError:
-            raise InputError(f"disturbance {spec!r}: {item!r} is not NAME=NUMBER") from None
-    if positional and "amp" not in args:
-        args["amp"] = positional[0]
+    args = _settings(spec, rest)
 
     def take(*allowed: str) -> dict[str, float]:
         unknown = sorted(set(args) - set(allowed))

@@ -269,7 +269,18 @@ def test_non_finite_enclosures_claim_nothing():
         assert not is_positive_definite(np.array([[1.0, bad], [bad, 1.0]]))
     big = Enclosure(np.eye(2), np.full((2, 2), 1e300))  # the radius' square overflows
     assert not is_positive_definite(big)
-    assert norm2_upper(big) == np.inf
+    # the Frobenius norm is 2e300 (+1): scaled before squaring, the bound stays finite and sound
+    assert 2e300 <= norm2_upper(big) <= 2.0000001e300
+    assert norm2_upper(Enclosure(np.eye(2), np.full((2, 2), 1e308))) == np.inf  # 2e308 overflows
+
+
+def test_norm_of_tiny_matrices_does_not_underflow():
+    """Squares of entries below ~1e-154 underflow: ||[3e-209, 4e-209]|| used to be bounded by
+    1e-290, below its true value 5e-209."""
+    for scale in (1e-160, 1e-209, 1e-300, 5e-324):
+        S = np.array([[3.0, 4.0]]) * scale
+        true = float(np.hypot(S[0, 0], S[0, 1]))
+        assert true <= norm2_upper(S) <= 1.0000001 * true + 1e-290
 
 
 # --- enclosure arithmetic against the exact hull --------------------------------------------------
@@ -603,3 +614,76 @@ def test_the_zero_matrix_has_a_lower_bound():
     for n in (1, 3):
         lo = float(min_eig_lower(np.zeros((n, n))))
         assert math.isfinite(lo) and lo <= 0.0
+
+
+def test_a_zero_pivot_is_not_a_positive_pivot():
+    # singular positive semidefinite matrices whose float Cholesky meets an exact zero pivot
+    # (1 - 1 = 0, 1 - 0.5^2 * 4 = 0): the factorisation has not proven lambda_min > 0
+    for T in ([[1.0, 1.0], [1.0, 1.0]], [[4.0, 2.0], [2.0, 1.0]], [[0.0]]):
+        T = np.array(T)
+        assert not is_pd_exact(frac(T))
+        assert not bool(verify._cholesky_succeeds(T))
+        assert not bool(verify._cholesky_succeeds(T[None, None]).any())
+    assert bool(verify._cholesky_succeeds(np.array([[1.0, 1.0], [1.0, 1.0 + 2**-52]])))
+
+
+def test_stacks_of_any_depth_check_every_row_and_column():
+    # (2, 2, 3, 3): the documented stack shape (..., n, n), with the matrices' size (3) unlike
+    # the stack's (2); a matrix whose leading 2 x 2 block is positive definite but which is
+    # indefinite (the last pivot 1 - 2 < 0) must be refused at its own place in the stack
+    rng = np.random.default_rng(11)
+    good = random_symmetric(rng, [1.0, 2.0, 3.0])
+    bad = np.array([[1.0, 0.0, 1.0], [0.0, 1.0, 1.0], [1.0, 1.0, 1.0]])
+    assert is_pd_exact(frac(bad[:2, :2])) and not is_pd_exact(frac(bad))
+    stack = np.stack([np.stack([good, bad]), np.stack([bad, 2 * good])])
+    np.testing.assert_array_equal(is_positive_definite(stack), [[True, False], [False, True]])
+    np.testing.assert_array_equal(verify._cholesky_succeeds(stack), [[True, False], [False, True]])
+    lo = min_eig_lower(stack)
+    assert lo.shape == (2, 2)
+    for i, j in np.ndindex(2, 2):
+        assert lo[i, j] == min_eig_lower(stack[i, j])
+        assert is_pd_exact(shifted(frac(stack[i, j]), Fraction(float(lo[i, j]))))
+    assert lo[0, 1] < 0 and lo[1, 0] < 0
+
+
+def test_the_weyl_radius_of_a_rank_one_box_covers_the_lost_squares():
+    # rad = v v' with v = (1 x 8, s x 120), s^2 = 0.99 u: in numpy's pairwise sum each of the
+    # 8 accumulators of a 128-block holds a 1 in the first 8 rows, and every s^2 added to it is
+    # lost, so the float Frobenius norm falls ~8.8 u below lambda_max(rad) (X = rad is in the
+    # box; for a rank-one matrix the Frobenius and spectral norms agree): the radius's inflation
+    # (n^2 + 8 roundings) must cover that, a fixed few roundings do not
+    n, b = 128, 8
+    s = math.sqrt(0.99 * U)
+    v = np.full(n, s)
+    v[:b] = 1.0
+    rad = np.outer(v, v)
+    _, r = verify._split(Enclosure(np.zeros((n, n)), rad))
+    vf = [Fraction(float(x)) for x in v]
+    R = frac(rad)
+    rayleigh = sum(vf[i] * sum(R[i][j] * vf[j] for j in range(n)) for i in range(n)) / sum(
+        x * x for x in vf
+    )  # <= lambda_max(rad)
+    raw = Fraction(float(np.sqrt(np.square(rad).sum())))
+    assert raw < rayleigh * (1 - 4 * Fraction(U))  # the case occurs: more than 4 u is lost
+    assert Fraction(float(r)) >= rayleigh
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+@pytest.mark.parametrize("R", [1e3, 1e10, 3.0e15])
+def test_a_radius_that_dwarfs_the_midpoint_is_never_deflated(n, R):
+    # S = {X: |X - I| <= R e1 e1'}: lambda_min over S is exactly 1 - R (X = I - R e1 e1'). A
+    # Weyl radius shrunk by a few ulps of R (an inflation with fewer roundings than the
+    # Frobenius sum has, or a negative count) would claim lambda_min > margin for margins up
+    # to ~u R above 1 - R, far beyond the Cholesky shift's slack (~u |sigma|, sigma ~ 1 here)
+    rad = np.zeros((n, n))
+    rad[0, 0] = R
+    S = Enclosure(np.eye(n), rad)
+    truth = 1 - Fraction(R)
+    claims = 0
+    for margin in ulp_window(1.0 - R, 16, step=1):
+        if bool(is_positive_definite(S, margin)):
+            claims += 1
+            assert truth > Fraction(margin), (margin, float(truth))
+    assert bool(is_positive_definite(S, (1.0 - R) - 64 * U * R))  # no false refusal
+    lo = Fraction(float(min_eig_lower(S)))
+    assert lo < truth
