@@ -183,7 +183,10 @@ def _before(d: qfi_opt.Design, c: qfi_opt.Certificate) -> tuple[float, float, fl
 
 def random_plants(count: int) -> None:
     """Print per plant and summary ratios before / after (see the module docstring)."""
-    head = f"{'n':>2} {'nw':>2} {'kind':>9} | {'err before':>10} {'after':>7} | {'x before':>9} {'after':>7}"
+    head = (
+        f"{'n':>2} {'nw':>2} {'kind':>9} | {'err before':>10} {'after':>7} | {'x before':>9} "
+        f"{'after':>7} | {'Thm 1':>7} {'x: ell':>7} {'x: L1':>7}"
+    )
     print(f"certified bound / reachable worst case (alpha = 1), {count} random matched plants")
     print(head)
     print("-" * len(head))
@@ -204,18 +207,29 @@ def random_plants(count: int) -> None:
         wrapped[1] += not (math.isfinite(c.state_bounds["l1"]) and c.state_bounds["l1"] < 1e3 * rx)
         assert c.error_bound_l1 is not None
         e_new = min(c.error_bound, c.error_bound_l1)
-        row = (e_old / re, e_new / re, x_old / rx, c.state_bound / rx)
+        row = (
+            e_old / re,
+            e_new / re,
+            x_old / rx,
+            c.state_bound / rx,
+            c.error_bound / re,
+            c.state_bounds["ellipsoid"] / rx,
+            c.state_bounds["l1"] / rx,
+        )
         rows.append(row)
         kind = kinds[k % 3] if not (k % 3 == 2 and p.nw < 2) else "random"
         print(
             f"{p.n:2d} {p.nw:2d} {kind:>9} | {row[0]:10.4f} {row[1]:7.4f} | {row[2]:9.4f} "
-            f"{row[3]:7.4f}"
+            f"{row[3]:7.4f} | {row[4]:7.4f} {row[5]:7.4f} {row[6]:7.4f}"
         )
     arr = np.array(rows)
     print("-" * len(head))
     for name, f in (("median", np.median), ("max", np.max), ("min", np.min)):
         v = f(arr, axis=0)
-        print(f"{name:>15} | {v[0]:10.4f} {v[1]:7.4f} | {v[2]:9.4f} {v[3]:7.4f}")
+        print(
+            f"{name:>15} | {v[0]:10.4f} {v[1]:7.4f} | {v[2]:9.4f} {v[3]:7.4f} | {v[4]:7.4f} "
+            f"{v[5]:7.4f} {v[6]:7.4f}"
+        )
     print(f"state L1 bound inf or > 1e3 x the worst case: before {wrapped[0]}, after {wrapped[1]}")
     print("targets: state median <= 1.10, max <= 1.30; error max <= 1.30; every ratio >= 1")
     if (arr < 1.0 - 2e-3).any():
