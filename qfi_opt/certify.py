@@ -33,6 +33,7 @@ from .arguments import checked, optional, real
 from .design import Design
 from .errors import InfeasibleError, InputError, SolverError, option
 from .exact_matching import in_range_exactly, residual_is_rounding, residual_is_zero
+from .l1_bound import l1_lyapunov
 from .lyapunov import solve_lyapunov
 from .verify import (
     TINY,
@@ -705,7 +706,13 @@ L1_MAX_STEPS = 20000
 
 
 def l1_gains(
-    A: Enclosure, G: Array, C: Array, decay: DecayBounds, *, steps: int = L1_STEPS
+    A: Enclosure,
+    G: Array,
+    C: Array,
+    decay: DecayBounds,
+    *,
+    steps: int = L1_STEPS,
+    method: Literal["lyapunov", "entrywise"] = "lyapunov",
 ) -> Array:
     """Proven upper bounds on int_0^inf ||C exp(A s) G|| ds for each A of the stack.
 
@@ -720,8 +727,14 @@ def l1_gains(
     that M e^{beta T} = 1e-4. The decay certificate is not taken on trust: (M, beta) are
     re-proven from its Lyapunov matrix P for A (:func:`verify_decay`). inf where that fails, or
     where the loop is so stiff that more than L1_MAX_STEPS steps would be needed.
+
+    ``method="lyapunov"`` (default) carries exp(A k h) as float matrices with one error radius
+    in the norm of P (:func:`qfi_opt.l1_bound.l1_lyapunov`: no wrapping, a second-order step bound and a horizon
+    that stops once the tail is negligible) and falls back
+    to the entrywise interval powers of exp(A h) where that gives nothing finite;
+    ``"entrywise"`` uses the interval powers alone (their radii wrap for a non-normal A).
     """
-    N, nz, _ = A.mid.shape
+    N = A.mid.shape[0]
     out = np.full(N, np.inf)
     decay = verify_decay(A, decay.P, "L1 tail")
     ok = decay.verified & (decay.beta < 0)
@@ -730,25 +743,47 @@ def l1_gains(
     with np.errstate(all="ignore"):
         T_all = np.log(1e4 * decay.M) / np.abs(decay.beta)
         need = np.ceil(2.0 * _inf_norm_upper(A) * T_all)  # steps that keep ||A h|| <= 1/2
-    ok &= np.isfinite(need) & (need <= L1_MAX_STEPS)
-    if not ok.any():
+    ok &= np.isfinite(T_all) & (T_all > 0)
+    if method == "lyapunov" and ok.any():
+        i = np.flatnonzero(ok)
+        out[i] = l1_lyapunov(
+            Enclosure(A.mid[i], A.rad[i]),
+            C,
+            G,
+            decay.M[i],
+            decay.beta[i],
+            decay.P[i],
+            T_all[i],
+            steps=steps,
+            max_steps=L1_MAX_STEPS,
+        )
+    # the entrywise interval powers where the Lyapunov-norm radius gave nothing finite
+    idx = np.flatnonzero(ok & ~np.isfinite(out) & np.isfinite(need) & (need <= L1_MAX_STEPS))
+    if idx.size == 0:
         return out
-    idx = np.flatnonzero(ok)
     Ak = Enclosure(A.mid[idx], A.rad[idx])
-    M, beta, T = decay.M[idx], decay.beta[idx], T_all[idx]
     steps = max(steps, int(need[idx].max()))
-    h = T / steps
+    h = T_all[idx] / steps
     E, hull = _expm_step(Ak, h)
+    out[idx] = _l1_entrywise(E, hull, C, G, decay.M[idx], decay.beta[idx], h, steps)
+    return out
+
+
+def _l1_entrywise(
+    E: Enclosure, hull: Enclosure, C: Array, G: Array, M: Array, beta: Array, h: Array, steps: int
+) -> Array:
+    """The upper Riemann sum of :func:`l1_gains` with exp(A k h) enclosed by interval powers of
+    E (sound, but the radii wrap for a non-normal A)."""
+    nz = E.mid.shape[-1]
     CG, Gx = exact(C), exact(G)
-    P = exact(np.broadcast_to(np.eye(nz), Ak.mid.shape).copy())  # exp(A k h)
-    total = np.zeros(idx.size)
+    P = exact(np.broadcast_to(np.eye(nz), E.mid.shape).copy())  # exp(A k h)
+    total = np.zeros(E.mid.shape[0])
     for _ in range(steps):
         total = total + h * norm2_upper(CG @ P @ hull @ Gx)
         P = P @ E
     tail = norm2_upper(CG) * M / np.abs(beta) * norm2_upper(P @ Gx)
     res = (total + tail) * (1 + 1e-12)
-    out[idx] = np.where(np.isfinite(res), res, np.inf)
-    return out
+    return np.where(np.isfinite(res), res, np.inf)
 
 
 @dataclass(frozen=True)
@@ -821,7 +856,7 @@ def certify_arrays(
     if tight:
         eye_w = np.eye(nw)
         err_l1 = l1_gains(F, -eye_w, eye_w, obs)
-        cl_z = decay_bounds(Acl, search="none")
+        cl_z = decay_bounds(Acl, search=search)  # a slow rate would need too many steps
         G = np.vstack([np.zeros((n, nw)), -eye_w])
         C = np.hstack([np.eye(n), np.zeros((n, nw))])
         state_l1 = l1_gains(Acl, G, C, cl_z)
