@@ -1043,6 +1043,77 @@ def _times(alpha: float, gain: float) -> float:
     return alpha * gain * _UP if math.isfinite(gain) else math.inf
 
 
+def _checked_alpha(alpha: Any, w_max: float | None) -> float:
+    """alpha (Assumption 1) and w_max as finite numbers >= 0, or InputError."""
+    try:
+        alpha = float(alpha)
+    except (TypeError, ValueError):
+        raise InputError(f"{option('alpha')} must be a number; got {alpha!r}") from None
+    if not math.isfinite(alpha) or alpha < 0:
+        raise InputError(
+            f"{option('alpha')} (the bound on ||dw/dt||) must be finite and >= 0; got {alpha}"
+        )
+    if w_max is not None and (not math.isfinite(w_max) or w_max < 0):
+        raise InputError(
+            f"{option('w_max')} (the bound on ||w||) must be finite and >= 0; got {w_max}"
+        )
+    return alpha
+
+
+@dataclass(frozen=True)
+class _StateBounds:
+    """The state bounds of one design (Theorem 2 (b) and its refinements), with their notes."""
+
+    bounds: dict[str, float]
+    notes: list[str]
+    residual_gain: float
+    Q_ell: Array | None
+    rate: float | None
+
+
+def _state_bounds(
+    design: Design, arr: Any, alpha: float, w_max: float | None, *, ellipsoid: bool, tight: bool
+) -> _StateBounds:
+    """The cascade, L1 and ellipsoid state bounds of ``certify`` from its certified arrays, with
+    the mismatch and the matching residual accounted for."""
+    p = design.plant
+    notes: list[str] = []
+    bounds = {"cascade": _times(alpha, float(arr.cascade_gain[0]))}
+    Q_ell: Array | None = None
+    rate: float | None = None
+    if not design.matched:
+        r = float(norm2_upper(exact(p.B) @ exact(design.Kw) + exact(p.Bw)))
+        notes.append(
+            f"mismatched disturbance: ||B Kw + Bw|| = {r:.3g}, so x depends on w itself, not only "
+            f"on dw/dt; the state bound needs {option('w_max')}"
+        )
+        if w_max is None:
+            bounds["cascade"] = math.inf
+        else:
+            bounds["cascade"] = (
+                bounds["cascade"] + _times(w_max, float(arr.mismatch_gain[0]))
+            ) * _UP
+            notes.append(f"state bound assumes ||w|| <= w_max = {w_max:g}")
+    if design.matched and tight:
+        bounds["l1"] = _times(alpha, float(arr.state_l1_gain[0]))
+    if design.matched and ellipsoid:
+        gain = float(arr.ellipsoid.gain[0])
+        bounds["ellipsoid"] = _times(alpha, gain)
+        if math.isfinite(gain):
+            Q_ell, rate = arr.ellipsoid.Q[0], float(arr.ellipsoid.rate[0])
+        else:
+            notes.append("the invariant-ellipsoid LMI gave no verified bound")
+    # Theorem 2 (b) needs B Kw + Bw = 0 exactly; the float gains meet it only to rounding, and
+    # the residual r couples w itself into x: x' = (A + BK) x + B Kw e + r w. Its effect,
+    # residual_gain * sup ||w|| (residual_gain = M0 ||r|| / |beta0|, proven), is part of the
+    # claim: added to every state bound when w_max is given, stated otherwise.
+    residual_gain = 0.0 if _residual_is_zero(design) else float(arr.mismatch_gain[0])
+    if design.matched and residual_gain > 0:
+        bounds, more = _residual_bounds(design, bounds, residual_gain, w_max)
+        notes += more
+    return _StateBounds(bounds, notes, residual_gain, Q_ell, rate)
+
+
 @overload
 def certify(
     design: Design,
@@ -1112,18 +1183,7 @@ def certify(
         raise InputError(
             f"certify needs a Design; got {type(design).__name__} (use qfi_opt.design(...))"
         )
-    try:
-        alpha = float(alpha)
-    except (TypeError, ValueError):
-        raise InputError(f"{option('alpha')} must be a number; got {alpha!r}") from None
-    if not math.isfinite(alpha) or alpha < 0:
-        raise InputError(
-            f"{option('alpha')} (the bound on ||dw/dt||) must be finite and >= 0; got {alpha}"
-        )
-    if w_max is not None and (not math.isfinite(w_max) or w_max < 0):
-        raise InputError(
-            f"{option('w_max')} (the bound on ||w||) must be finite and >= 0; got {w_max}"
-        )
+    alpha = _checked_alpha(alpha, w_max)
     p = design.plant
     arr = certify_arrays(
         p.A[None],
@@ -1137,41 +1197,9 @@ def certify(
         tight=tight and design.matched,
     )
     obs, cl = arr.observer.at(0), arr.closed_loop.at(0)
-    notes: list[str] = []
     error_bound = _times(alpha, float(arr.error_gain[0]))
-    bounds = {"cascade": _times(alpha, float(arr.cascade_gain[0]))}
-    Q_ell: Array | None = None
-    rate: float | None = None
-    if not design.matched:
-        r = float(norm2_upper(exact(p.B) @ exact(design.Kw) + exact(p.Bw)))
-        notes.append(
-            f"mismatched disturbance: ||B Kw + Bw|| = {r:.3g}, so x depends on w itself, not only "
-            f"on dw/dt; the state bound needs {option('w_max')}"
-        )
-        if w_max is None:
-            bounds["cascade"] = math.inf
-        else:
-            bounds["cascade"] = (
-                bounds["cascade"] + _times(w_max, float(arr.mismatch_gain[0]))
-            ) * _UP
-            notes.append(f"state bound assumes ||w|| <= w_max = {w_max:g}")
-    if design.matched and tight:
-        bounds["l1"] = _times(alpha, float(arr.state_l1_gain[0]))
-    if design.matched and ellipsoid:
-        gain = float(arr.ellipsoid.gain[0])
-        bounds["ellipsoid"] = _times(alpha, gain)
-        if math.isfinite(gain):
-            Q_ell, rate = arr.ellipsoid.Q[0], float(arr.ellipsoid.rate[0])
-        else:
-            notes.append("the invariant-ellipsoid LMI gave no verified bound")
-    # Theorem 2 (b) needs B Kw + Bw = 0 exactly; the float gains meet it only to rounding, and
-    # the residual r couples w itself into x: x' = (A + BK) x + B Kw e + r w. Its effect,
-    # residual_gain * sup ||w|| (residual_gain = M0 ||r|| / |beta0|, proven), is part of the
-    # claim: added to every state bound when w_max is given, stated otherwise.
-    residual_gain = 0.0 if _residual_is_zero(design) else float(arr.mismatch_gain[0])
-    if design.matched and residual_gain > 0:
-        bounds, more = _residual_bounds(design, bounds, residual_gain, w_max)
-        notes += more
+    sb = _state_bounds(design, arr, alpha, w_max, ellipsoid=ellipsoid, tight=tight)
+    bounds, notes, residual_gain = sb.bounds, list(sb.notes), sb.residual_gain
     if not obs.verified:
         notes.append("no (M, beta) of -L Bw verified")
     if not cl.verified:
@@ -1187,8 +1215,8 @@ def certify(
         state_bounds=bounds,
         observer=obs,
         closed_loop=cl,
-        ellipsoid_Q=Q_ell,
-        ellipsoid_rate=rate,
+        ellipsoid_Q=sb.Q_ell,
+        ellipsoid_rate=sb.rate,
         w_max=w_max,
         BKw_norm=float(arr.BKw_norm[0]),
         residual_gain=residual_gain if design.matched else float(arr.mismatch_gain[0]),
