@@ -443,7 +443,8 @@ def _chunks(
         yield sl, tr, out.x_norm, out.e_norm
 
 
-@checked(
+#: the boundary checks shared by simulate_chunks and simulate_batch (the same arguments)
+_batch_checks = checked(
     v=matrix,
     x0=matrix,
     w_hat0=optional(matrix),
@@ -451,6 +452,9 @@ def _chunks(
     dt=real,
     method=one_of("auto", "exact", "integrator"),
 )
+
+
+@_batch_checks
 def simulate_chunks(
     schedule: Schedule,
     *,
@@ -571,14 +575,7 @@ def simulate_batch(
 ) -> BatchPeaks: ...
 
 
-@checked(
-    v=matrix,
-    x0=matrix,
-    w_hat0=optional(matrix),
-    t_final=real,
-    dt=real,
-    method=one_of("auto", "exact", "integrator"),
-)
+@_batch_checks
 def simulate_batch(
     schedule: Schedule,
     *,
