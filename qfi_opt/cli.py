@@ -9,6 +9,7 @@ import argparse
 import json
 import math
 import os
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -1216,6 +1217,10 @@ def run() -> NoReturn:
     SIGINT at exit (status -2 instead of 130) although the run handled it.
     """
     code = main()
+    # the run is over (its output complete or refused): a signal from now on is too late to
+    # interrupt anything, and must not turn the status into a kill by the default handler
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
     if code >= 128:
         try:
             sys.stdout.flush()
