@@ -111,7 +111,12 @@ TARGETS: dict[str, Target] = {
     "interval": Target(
         ("qfi_opt/interval.py",),
         # test_robust_interval: the only tests that reach BoxFunction (the box path)
-        ("tests/test_proof_interval.py", "tests/test_robust_interval.py", "tests/test_audit.py"),
+        (
+            "tests/test_proof_interval.py",
+            "tests/test_proof_interval_ops.py",
+            "tests/test_robust_interval.py",
+            "tests/test_audit.py",
+        ),
         constants=(
             ("qfi_opt/interval.py", "_REL"),
             ("qfi_opt/interval.py", "_ABS"),

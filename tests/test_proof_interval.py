@@ -21,7 +21,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from qfi_opt.interval import IntervalFunction, to_enclosure
+from qfi_opt import ModelError
+from qfi_opt.interval import BoxFunction, IntervalFunction, to_enclosure
 
 D = decimal.Decimal
 CTX = decimal.Context(prec=60)
@@ -148,19 +149,37 @@ def _ops():
 
 
 OPS = _ops()
-#: where each operation is defined and finite (the interval ends are drawn inside)
+#: where each operation is defined and finite (the interval ends are drawn inside); the
+#: operations with a pole get both of its sides
 DOMAIN = {
-    "c / x": (0.01, 50.0),
-    "1 / x": (0.01, 50.0),
-    "x^-2": (0.01, 50.0),
-    "sqrt": (0.0, 50.0),
-    "log": (1e-3, 50.0),
-    "exp": (-30.0, 30.0),
-    "sinh": (-30.0, 30.0),
-    "cosh": (-30.0, 30.0),
-    "x^x": (0.05, 20.0),
-    "tan": (-1.5, 1.5),
+    "c / x": [(0.01, 50.0), (-50.0, -0.01)],
+    "1 / x": [(0.01, 50.0), (-50.0, -0.01)],
+    "x^-2": [(0.01, 50.0), (-50.0, -0.01)],
+    "sqrt": [(0.0, 50.0)],
+    "log": [(1e-3, 50.0)],
+    "exp": [(-30.0, 30.0)],
+    "sinh": [(-30.0, 30.0)],
+    "cosh": [(-30.0, 30.0)],
+    "x^x": [(0.05, 20.0)],
+    "tan": [(-1.5, 1.5)],
 }
+
+
+def three_ways(fun: ca.Function, lo: np.ndarray, hi: np.ndarray) -> dict[str, tuple]:
+    """Output 0 on [lo_k, hi_k] by the scalar path, by a box of one coordinate (its own copy of
+    the instruction walk) and by the box's mean-value form: each must enclose on its own. (The
+    mean-value form is left out where the derivative uses an operation interval evaluation does
+    not support, e.g. sign for |x|: enclose() then raises ModelError, refusing.)"""
+    box = BoxFunction(fun)
+    out = {
+        "scalar": IntervalFunction(fun).natural(lo, hi)[0],
+        "box": box.natural(lo[:, None], hi[:, None])[0],
+    }
+    try:
+        out["mean value"] = box.enclose(lo[:, None], hi[:, None]).outputs[0]
+    except ModelError:
+        pass
+    return out
 
 
 def endpoints(rng: np.random.Generator, lo: float, hi: float, count: int):
@@ -197,9 +216,11 @@ def test_every_operation_encloses_its_exact_range(name):
     x = ca.SX.sym("x")
     fn = IntervalFunction(ca.Function("f", [x], [build(x)]))
     rng = np.random.default_rng(abs(hash(name)) % 2**32)
-    lo_dom, hi_dom = DOMAIN.get(name, (-40.0, 40.0))
-    ends = endpoints(rng, lo_dom, hi_dom, 150)
-    lo, hi = fn.natural(ends[:, 0], ends[:, 1])[0]
+    domains = DOMAIN.get(name, [(-40.0, 40.0)])
+    ends = np.vstack([endpoints(rng, lo, hi, 150 // len(domains)) for lo, hi in domains])
+    if domains[0][0] == 0.0:  # an end exactly at the domain's edge
+        ends = np.vstack([ends, [[0.0, 0.0], [0.0, 1e-300], [0.0, 2.0]]])
+    paths = three_ways(fn.fun, ends[:, 0], ends[:, 1])
     for k, (a, b) in enumerate(ends):
         da, db = dec(a), dec(b)
         values = [f(da), f(db)]
@@ -207,8 +228,15 @@ def test_every_operation_encloses_its_exact_range(name):
             values += extremes(da, db)
         elif name in ("sin", "cos"):
             values += periodic_extremes(name, da, db)
-        for v in values:
-            assert dec(lo[k, 0]) <= v + slack(v) and v - slack(v) <= dec(hi[k, 0]), (name, a, b, v)
+        for path, (lo, hi) in paths.items():
+            for v in values:
+                assert dec(lo[k, 0]) <= v + slack(v) and v - slack(v) <= dec(hi[k, 0]), (
+                    name,
+                    path,
+                    a,
+                    b,
+                    v,
+                )
 
 
 def test_results_that_underflow_are_enclosed():
