@@ -41,11 +41,16 @@ Array = NDArray[np.float64]
 _REL = 4.0 * 2.0**-52  # outward rounding: a few ulps, covers libm's error on transcendentals
 _ABS = 1e-300
 _U = 2.0**-53
+_MAX = float(np.finfo(np.float64).max)
 
 
 def _out(lo: Array, hi: Array) -> tuple[Array, Array]:
+    """[lo, hi] rounded outward. A lower bound of +inf (or an upper one of -inf) is an overflow
+    of a finite value (exp(800), 1e200 * 1e200): it becomes the largest float, a true bound."""
     lo = np.where(np.isfinite(lo), lo - (np.abs(lo) * _REL + _ABS), lo)
     hi = np.where(np.isfinite(hi), hi + (np.abs(hi) * _REL + _ABS), hi)
+    lo = np.where(lo == np.inf, _MAX, lo)
+    hi = np.where(hi == -np.inf, -_MAX, hi)
     bad = np.isnan(lo) | np.isnan(hi)
     return np.where(bad, -np.inf, lo), np.where(bad, np.inf, hi)
 
@@ -213,10 +218,16 @@ def _binary(op: int, a: Array, b: Array, c: Array, d: Array) -> tuple[Array, Arr
     raise ModelError(f"interval evaluation does not support the CasADi operation {op}")
 
 
+def _unbounded(a: Array, b: Array) -> NDArray[np.bool_]:
+    """Where [a, b] has an infinite end (a value there may be inf in CasADi's evaluation)."""
+    return np.asarray(~(np.isfinite(a) & np.isfinite(b)))
+
+
 def _may_be_nan(op: int, a: Array, b: Array, c: Array, d: Array) -> NDArray[np.bool_]:
-    """Where the operation may produce NaN (or an infinity that later gives NaN) from finite
-    operands in [a, b] (and [c, d] for binary ones): outside the domain of sqrt, log and real
-    powers, and 1/x or y/x for an x interval containing 0."""
+    """Where the operation may produce NaN (or an infinity that later gives NaN) from operands
+    in [a, b] (and [c, d] for binary ones): outside the domain of sqrt, log and real powers,
+    1/x or y/x for an x interval containing 0, and 0 * inf or inf / inf where an operand's
+    interval has an infinite end (an overflow: CasADi's 0 * exp(800) is NaN)."""
     with np.errstate(invalid="ignore"):
         if op == ca.OP_SQRT:
             return np.asarray(a < 0)
@@ -224,8 +235,12 @@ def _may_be_nan(op: int, a: Array, b: Array, c: Array, d: Array) -> NDArray[np.b
             return np.asarray(a <= 0)
         if op == ca.OP_INV:
             return np.asarray((a <= 0) & (b >= 0))
-        if op == ca.OP_DIV:
-            return np.asarray((c <= 0) & (d >= 0))
+        if op == ca.OP_DIV:  # y / 0, and inf / inf (an overflow in each operand)
+            return np.asarray(((c <= 0) & (d >= 0)) | (_unbounded(a, b) & _unbounded(c, d)))
+        if op == ca.OP_MUL:  # 0 * inf: an operand that may be 0 times one that may overflow
+            return np.asarray(
+                ((a <= 0) & (b >= 0) & _unbounded(c, d)) | ((c <= 0) & (d >= 0) & _unbounded(a, b))
+            )
         if op in (ca.OP_POW, ca.OP_CONSTPOW):
             exact_int = (c == d) & (np.round(c) == c) & (np.abs(c) < 64)
             if np.all(exact_int):  # the integer powers of _binary: 1/0 only for k < 0

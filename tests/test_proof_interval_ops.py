@@ -461,3 +461,35 @@ def test_no_mean_value_form_where_the_hessian_may_jump_or_a_slope_is_unbounded()
     enc = BoxFunction(ca.Function("f", [q], [f_sqrt])).enclose(lo, hi)
     assert enc.mean_value.tolist() == [False, False, True]
     assert np.all(enc.slope[0][1] == np.inf) and np.all(enc.jacobian[0][0][1] == -np.inf)
+
+
+def test_an_overflow_is_a_bound_not_a_value():
+    # exp(800) and (1e200)^2 are finite reals beyond the largest float: a lower bound of +inf
+    # would exclude them (and exp(2x) / exp(x) on [800, 801] became [0, 0] through inf * 0);
+    # CasADi's own 0 * exp(800) is NaN, so fmax(fmin(x, 0) exp(x), -1) is -1 there
+    x = ca.SX.sym("x")
+    cases = [
+        (ca.exp(x), (800.0, 900.0), CTX.exp),
+        (x * x, (1e200, 1e201), lambda v: v * v),
+        (x * 1e300, (1e10, 1e20), lambda v: v * D(1e300)),
+        (-x * 1e300, (1e10, 1e20), lambda v: -v * D(1e300)),
+        (ca.exp(2.0 * x) / ca.exp(x), (800.0, 801.0), CTX.exp),
+        (ca.sinh(x), (800.0, 900.0), lambda v: (CTX.exp(v) - CTX.exp(-v)) / 2),
+        (ca.cosh(x), (-900.0, -800.0), lambda v: (CTX.exp(v) + CTX.exp(-v)) / 2),
+    ]
+    with decimal.localcontext(CTX), np.errstate(over="ignore", invalid="ignore"):
+        for expr, (a, b), exact in cases:
+            fun = ca.Function("f", [x], [expr])
+            for path, (lo, hi) in {
+                "scalar": IntervalFunction(fun).natural(np.array([a]), np.array([b]))[0],
+                "box": BoxFunction(fun).natural(np.array([[a]]), np.array([[b]]))[0],
+            }.items():
+                for v in (D(a), D(b)):
+                    val = exact(v)
+                    assert (lo[0, 0] == -np.inf or D(lo[0, 0]) <= val) and (
+                        hi[0, 0] == np.inf or val <= D(hi[0, 0])
+                    ), (str(expr), path, a, b, lo[0, 0], hi[0, 0])
+        fun = ca.Function("f", [x], [ca.fmax(ca.fmin(x, 0.0) * ca.exp(x), -1.0)])
+        assert float(fun(800.0)) == -1.0 and float(fun(0.0)) == 0.0
+        lo, hi = IntervalFunction(fun).natural(np.array([0.0]), np.array([800.0]))[0]
+        assert lo[0, 0] <= -1.0 and 0.0 <= hi[0, 0]
