@@ -151,6 +151,9 @@ NAN_CASES = {
     "x^0.5 < 0": (lambda x: x**0.5 <= ca.inf, (-1.0, 1.0), [-1.0]),
     "x^0.5 at 0": (lambda x: ca.fmin(x**-0.5, 1.0) * 0.0 + (x**-0.5 <= ca.inf), (0.0, 1.0), []),
     "nan constant": (lambda x: ca.fmax(x, math.nan), (0.0, 1.0), []),
+    "sin of an overflow": (lambda x: ca.sin(ca.exp(x)) <= 2.0, (0.0, 800.0), [800.0]),
+    "cos of an overflow": (lambda x: ca.cos(ca.exp(x)) <= 2.0, (0.0, 800.0), [800.0]),
+    "tan of an overflow": (lambda x: ca.tan(ca.exp(x)) <= ca.inf, (0.0, 800.0), [800.0]),
 }
 
 
@@ -254,6 +257,19 @@ def test_if_else_zero_and_not_on_every_condition_interval():
             if name != "if_else":  # the if-else sum is wider than its hull (two terms)
                 assert (e_lo[k, 0], e_hi[k, 0]) == (min(vals), max(vals)), (name, a, b, c, d)
             assert bool(jumps[k]) == (zero_possible and nonzero_possible), (name, a, b)
+    # the scalar path's own walk: the condition is the input itself, the value a constant
+    x = ca.SX.sym("x")
+    lo1, hi1 = np.array([a for a, _ in ivs]), np.array([b for _, b in ivs])
+    for name, expr in (("if_else_zero", ca.if_else(x, 2.0, 0.0)), ("not", ca.logic_not(x))):
+        fn = IntervalFunction(ca.Function("f", [x], [expr]))
+        (s_lo, s_hi), s_jumps = fn.natural(lo1, hi1)[0], fn.may_jump(lo1, hi1)
+        for k, (a, b) in enumerate(ivs):
+            zero_possible, nonzero_possible = a <= 0.0 <= b, not (a == 0.0 and b == 0.0)
+            on = 2.0 if name == "if_else_zero" else 0.0
+            off = 0.0 if name == "if_else_zero" else 1.0
+            vals = ([on] if nonzero_possible else []) + ([off] if zero_possible else [])
+            assert (s_lo[k, 0], s_hi[k, 0]) == (min(vals), max(vals)), (name, a, b)
+            assert bool(s_jumps[k]) == (zero_possible and nonzero_possible), (name, a, b)
 
 
 def test_every_undecided_comparison_is_a_possible_jump_whatever_comes_after():
@@ -473,6 +489,7 @@ def test_an_overflow_is_a_bound_not_a_value():
         (x * x, (1e200, 1e201), lambda v: v * v),
         (x * 1e300, (1e10, 1e20), lambda v: v * D(1e300)),
         (-x * 1e300, (1e10, 1e20), lambda v: -v * D(1e300)),
+        (x * -1e300, (1e10, 1e20), lambda v: -v * D(1e300)),
         (ca.exp(2.0 * x) / ca.exp(x), (800.0, 801.0), CTX.exp),
         (ca.sinh(x), (800.0, 900.0), lambda v: (CTX.exp(v) - CTX.exp(-v)) / 2),
         (ca.cosh(x), (-900.0, -800.0), lambda v: (CTX.exp(v) + CTX.exp(-v)) / 2),
