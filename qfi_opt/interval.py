@@ -226,8 +226,8 @@ def _unbounded(a: Array, b: Array) -> NDArray[np.bool_]:
 def _may_be_nan(op: int, a: Array, b: Array, c: Array, d: Array) -> NDArray[np.bool_]:
     """Where the operation may produce NaN (or an infinity that later gives NaN) from operands
     in [a, b] (and [c, d] for binary ones): outside the domain of sqrt, log and real powers,
-    1/x or y/x for an x interval containing 0, and 0 * inf, inf / inf or sin, cos, tan of inf
-    where an operand's interval has an infinite end (an overflow: CasADi's 0 * exp(800) and
+    1/x or y/x for an x interval containing 0, and inf - inf, 0 * inf, inf / inf or sin, cos,
+    tan of inf where the operands' intervals have an infinite end (an overflow: CasADi's 0 * exp(800) and
     sin(exp(800)) are NaN)."""
     with np.errstate(invalid="ignore"):
         if op == ca.OP_SQRT:
@@ -236,6 +236,8 @@ def _may_be_nan(op: int, a: Array, b: Array, c: Array, d: Array) -> NDArray[np.b
             return np.asarray(a <= 0)
         if op in (ca.OP_SIN, ca.OP_COS, ca.OP_TAN):  # sin(inf) is NaN (exp(800) = inf)
             return _unbounded(a, b)
+        if op in (ca.OP_ADD, ca.OP_SUB):  # inf - inf
+            return _unbounded(a, b) & _unbounded(c, d)
         if op == ca.OP_INV:
             return np.asarray((a <= 0) & (b >= 0))
         if op == ca.OP_DIV:  # y / 0, and inf / inf (an overflow in each operand)

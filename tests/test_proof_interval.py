@@ -314,8 +314,17 @@ def test_to_enclosure_contains_the_interval_exactly():
     width = np.abs(rng.normal(size=400)) * 10.0 ** rng.integers(-20, 1, size=400) * np.abs(lo)
     hi = lo + width
     ties = np.array([1.0, 1.0 + 2.0**-52, -1.0, 3.0])
-    lo = np.concatenate([lo, ties, [1e-310, -5e-324]])
-    hi = np.concatenate([hi, ties + np.array([2.0**-52, 2.0**-51, 2.0**-52, 0.0]), [3e-310, 0.0]])
+    # intervals across 0: the midpoint is ~0, so only the radius's own rounding covers hi
+    across = np.array([-1.0, -3.0, -(1.0 + 2.0**-52), -0.7])
+    lo = np.concatenate([lo, ties, [1e-310, -5e-324], across])
+    hi = np.concatenate(
+        [
+            hi,
+            ties + np.array([2.0**-52, 2.0**-51, 2.0**-52, 0.0]),
+            [3e-310, 0.0],
+            [1.0 + 2.0**-52, 3.0 + 2.0**-51, 1.0 + 2.0**-51, 0.7 + 2.0**-53],
+        ]
+    )
     enc = to_enclosure(lo[:, None], hi[:, None])
     for k in range(lo.size):
         m, r = Fraction(enc.mid[k, 0]), Fraction(enc.rad[k, 0])

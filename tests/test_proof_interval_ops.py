@@ -26,6 +26,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from qfi_opt import ModelError
 from qfi_opt.interval import BoxFunction, IntervalFunction
 
 D = decimal.Decimal
@@ -154,6 +155,8 @@ NAN_CASES = {
     "sin of an overflow": (lambda x: ca.sin(ca.exp(x)) <= 2.0, (0.0, 800.0), [800.0]),
     "cos of an overflow": (lambda x: ca.cos(ca.exp(x)) <= 2.0, (0.0, 800.0), [800.0]),
     "tan of an overflow": (lambda x: ca.tan(ca.exp(x)) <= ca.inf, (0.0, 800.0), [800.0]),
+    "inf - inf": (lambda x: ca.atan(ca.exp(x) - ca.exp(2.0 * x)) <= 2.0, (0.0, 800.0), [800.0]),
+    "-inf + inf": (lambda x: ca.atan(ca.exp(x) + -ca.exp(2.0 * x)) <= 2.0, (0.0, 800.0), [800.0]),
 }
 
 
@@ -185,6 +188,11 @@ def test_nan_in_a_second_operand_or_only_in_one_output():
     bf = _box2(lambda x, y: ca.fmax(x**y, 0.0) * ca.fmax(-x, 0.0) <= ca.inf)
     assert float(bf.fun(ca.DM([0.0, -1.0]))) == 0.0
     e_lo, e_hi = bf.natural(np.array([[0.0, -1.0]]), np.array([[1.0, -1.0]]))[0]
+    assert (e_lo[0, 0], e_hi[0, 0]) == (-np.inf, np.inf)
+    # an exponent interval with an integer end is not an integer power: (-1)^2.25 is NaN
+    pw = _box2(lambda x, y: x**y <= ca.inf)
+    assert float(pw.fun(ca.DM([-1.0, 2.25]))) == 0.0
+    e_lo, e_hi = pw.natural(np.array([[-1.0, 2.0]]), np.array([[1.0, 2.5]]))[0]
     assert (e_lo[0, 0], e_hi[0, 0]) == (-np.inf, np.inf)
     # a real power of a base that may be 0: CasADi gives 0^-0.5 = inf
     e_lo, e_hi = bf.natural(np.array([[0.0, -0.5]]), np.array([[1.0, -0.5]]))[0]
@@ -331,6 +339,26 @@ def test_assignments_and_repeated_nodes_keep_their_own_ranges():
         assert (e_lo[0, 2], e_hi[0, 2], e_lo[0, 3], e_hi[0, 3]) == (4.0, 9.0, -9.0, -4.0)
         assert e_lo[1, 1] == -np.inf and e_hi[1, 4] == np.inf  # sqrt of [-1, 1]: NaN-flagged
         assert (e_lo[1, 0], e_hi[1, 0], e_lo[1, 3], e_hi[1, 3]) == (-1.0, 1.0, -1.0, 1.0)
+
+
+def test_a_jump_of_the_value_alone_turns_the_mean_value_form_off():
+    # f = (q0 <= 1) + q1: CasADi's df/dq0 is 0 and has no comparison of its own, so only the
+    # value's jump shows that the mean-value form f(c) + 0 (q0 - c0) + ... does not hold
+    bf = _box2(lambda x, y: (x <= 1.0) + y)
+    lo, hi = np.array([[0.5, 2.0]]), np.array([[1.5, 2.0]])
+    enc = bf.enclose(lo, hi)
+    assert not enc.mean_value[0]
+    assert enc.outputs[0][0][0, 0] <= 2.0 and 3.0 <= enc.outputs[0][1][0, 0]
+    assert np.all(enc.jacobian[0][0] == -np.inf) and np.all(enc.jacobian[0][1] == np.inf)
+
+
+def test_an_interval_function_takes_one_scalar_input():
+    x, y = ca.SX.sym("x"), ca.SX.sym("y")
+    with pytest.raises(ModelError, match="one scalar input"):
+        IntervalFunction(ca.Function("f", [x, y], [x * y]))
+    with pytest.raises(ModelError, match="one scalar input"):
+        q = ca.SX.sym("q", 2)
+        IntervalFunction(ca.Function("f", [q], [q[0] * q[1]]))
 
 
 def test_the_input_may_be_nan():
