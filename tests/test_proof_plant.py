@@ -112,3 +112,19 @@ def test_a_reachable_unstable_mode_is_accepted_in_any_units():
         A, B = in_units(A0, B0, exponents)
         check = check_stabilizable(LinearPlant(A, B, B))
         assert check.holds and check.value > 1e-3
+
+
+@pytest.mark.parametrize("order", [[-1.0, -3.0, 2.0], [2.0, -1.0, -3.0], [-1.0, 2.0, -3.0]])
+def test_every_eigenvalue_is_examined_whatever_its_place(order):
+    # A diagonal (eigvals returns its diagonal in order), B reaching every mode but the one at 2:
+    # stable eigenvalues before or after it must not end the search, and the one mode that
+    # cannot be moved is the one named (truth by construction: e_k' B = 0 for that mode)
+    A = np.diag(order)
+    k = order.index(2.0)
+    B = np.ones((3, 1))
+    B[k, 0] = 0.0
+    check = check_stabilizable(LinearPlant(A, B, B), raise_error=False)
+    assert not check.holds and check.value < RANK_RTOL
+    assert "eigenvalue 2" in check.detail
+    # the same plant with the mode reached is stabilizable (the stable ones need nothing)
+    assert check_stabilizable(LinearPlant(A, np.ones((3, 1)), np.ones((3, 1)))).holds
