@@ -340,3 +340,32 @@ def test_the_enclosure_is_not_wider_than_the_rounding_needs():
     val = np.exp(a) + 0.1 * a
     assert np.all(hi[:, 0] - lo[:, 0] <= 64 * np.spacing(val))
     assert math.isfinite(float(lo.min()))
+
+
+@sixty_digits
+def test_extrema_of_sin_and_cos_at_large_arguments_are_not_missed():
+    # near x = -1e10 the float quotient (x - pi/2) / 2 pi that locates sin's peaks is off by
+    # ~1e-7 (fl(2 pi) < 2 pi), so a peak up to ~1e-6 before b is computed to lie after it, and
+    # sin(b) there is below 1 by more than the outward rounding covers (375 of 3000 such peaks):
+    # an interval [b - 1, b] that ends just past an exact peak must still reach 1 (and -1 for
+    # the troughs, and the same for cos)
+    rows = []
+    for name, offset in (("sin", PI / 2), ("cos", D(0))):
+        for sign in (1, -1):
+            k0 = -int(D(10) ** 10 / (2 * PI))
+            for k in range(k0, k0 + 1000):
+                p = offset + (2 * k + (0 if sign == 1 else 1)) * PI  # a peak, or a trough
+                b = float(p)
+                if dec(b) < p:
+                    b = float(np.nextafter(b, np.inf))
+                rows.append((name, sign, b - 1.0, b))
+    x = ca.SX.sym("x")
+    for name in ("sin", "cos"):
+        fn = IntervalFunction(ca.Function("f", [x], [OPS[name][0](x)]))
+        sel = [r for r in rows if r[0] == name]
+        lo, hi = fn.natural(np.array([r[2] for r in sel]), np.array([r[3] for r in sel]))[0]
+        for i, (_, sign, a, b) in enumerate(sel):
+            if sign == 1:
+                assert hi[i, 0] == 1.0, (name, a, b, hi[i, 0])
+            else:
+                assert lo[i, 0] == -1.0, (name, a, b, lo[i, 0])
