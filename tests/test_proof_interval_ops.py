@@ -155,6 +155,10 @@ NAN_CASES = {
     "sin of an overflow": (lambda x: ca.sin(ca.exp(x)) <= 2.0, (0.0, 800.0), [800.0]),
     "cos of an overflow": (lambda x: ca.cos(ca.exp(x)) <= 2.0, (0.0, 800.0), [800.0]),
     "tan of an overflow": (lambda x: ca.tan(ca.exp(x)) <= ca.inf, (0.0, 800.0), [800.0]),
+    "0 / 0 from above": (lambda x: ca.fmin(x, 0.0) / x <= ca.inf, (0.0, 1.0), [0.0]),
+    "0 / 0 from below": (lambda x: ca.fmax(x, 0.0) / x <= ca.inf, (-1.0, 0.0), [0.0]),
+    "0 / 0 across": (lambda x: ca.fmax(x, 0.0) * 0.5 / (x - 0.25) <= ca.inf, (0.0, 0.5), []),
+    "inf * 0": (lambda x: ca.exp(x) * ca.fmin(x, 0.0) <= ca.inf, (0.0, 800.0), [800.0]),
     "inf - inf": (lambda x: ca.atan(ca.exp(x) - ca.exp(2.0 * x)) <= 2.0, (0.0, 800.0), [800.0]),
     "-inf + inf": (lambda x: ca.atan(ca.exp(x) + -ca.exp(2.0 * x)) <= 2.0, (0.0, 800.0), [800.0]),
 }
