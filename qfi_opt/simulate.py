@@ -228,6 +228,47 @@ def output_grid(t_final: float, dt: float, *, whole_steps: bool = False) -> Arra
     return grid
 
 
+def _default_atol(x0v: Array, wh0: Array, dist: Any, tgrid: Array) -> float:
+    """ATOL times the size of the problem: max of ||x0||, ||w_hat0|| and max ||w|| on the grid."""
+    w_scale = float(np.max(np.abs(np.asarray(dist(tgrid), dtype=np.float64)), initial=0.0))
+    scale = max(float(np.abs(x0v).max()), float(np.abs(wh0).max(initial=0.0)), w_scale)
+    return ATOL * (scale if scale > 0 else 1.0)
+
+
+def _integrator(
+    z: Any, t: Any, rhs: Any, tgrid: Array, plugin: str, rtol: float, atol: float
+) -> Any:
+    """The CasADi integrator of the closed loop over the output grid (one user error if the
+    plugin cannot be built)."""
+    opts: dict[str, Any] = {}
+    if plugin in ("cvodes", "idas"):
+        # a step no longer than the output interval, so no feature of w(t) is stepped over
+        dt = float(tgrid[1] - tgrid[0])
+        opts = {"abstol": atol, "reltol": rtol, "max_num_steps": 100000, "max_step_size": dt}
+    try:
+        return ca.integrator(
+            "closed_loop", plugin, {"x": z, "t": t, "ode": rhs}, 0.0, tgrid[1:], opts
+        )
+    except RuntimeError as exc:
+        raise InputError(
+            f"cannot build a {plugin!r} integrator: {str(exc).splitlines()[-1]}"
+        ) from None
+
+
+def _initial_state(
+    design: Design, x0v: Array, wh0: Array, compensate: bool, lim: Any, size: int
+) -> Array:
+    """(x(0), p(0)) with p(0) = w_hat(0) - L x(0) (eq. (4)), and the servo's state when there is
+    one: it starts at the saturated law's first output."""
+    z0 = np.concatenate([x0v, wh0 - design.L @ x0v])
+    if size > z0.size:
+        u0 = design.K @ x0v + (design.Kw @ wh0 if compensate else 0.0)
+        if lim is not None and lim.u_max is not None:
+            u0 = np.clip(u0, -lim.u_max, lim.u_max)
+        z0 = np.concatenate([z0, u0])
+    return z0
+
+
 @checked(
     x0=matrix,
     w_hat0=optional(matrix),
@@ -280,32 +321,13 @@ def simulate(
     x0v = as_matrix(x0, "x0", (n, 1))[:, 0]
     wh0 = np.zeros(nw) if w_hat0 is None else as_matrix(w_hat0, "w_hat0", (nw, 1))[:, 0]
     tgrid = output_grid(t_final, dt)
-    dt = float(tgrid[1] - tgrid[0])
     dist = as_disturbance(w, nw)
     lim = None if limits is None else limits.checked(plant.m)
     z, t, rhs, outs = _closed_loop_rhs(design, dist, compensate, lim)
     if atol is None:
-        w_scale = float(np.max(np.abs(np.asarray(dist(tgrid), dtype=np.float64)), initial=0.0))
-        scale = max(float(np.abs(x0v).max()), float(np.abs(wh0).max(initial=0.0)), w_scale)
-        atol = ATOL * (scale if scale > 0 else 1.0)
-    opts: dict[str, Any] = {}
-    if plugin in ("cvodes", "idas"):
-        # a step no longer than the output interval, so no feature of w(t) is stepped over
-        opts = {"abstol": atol, "reltol": rtol, "max_num_steps": 100000, "max_step_size": dt}
-    try:
-        integ = ca.integrator(
-            "closed_loop", plugin, {"x": z, "t": t, "ode": rhs}, 0.0, tgrid[1:], opts
-        )
-    except RuntimeError as exc:
-        raise InputError(
-            f"cannot build a {plugin!r} integrator: {str(exc).splitlines()[-1]}"
-        ) from None
-    z0 = np.concatenate([x0v, wh0 - design.L @ x0v])  # p(0) = w_hat(0) - L x(0)
-    if z.shape[0] > z0.size:  # the servo starts at the saturated law's first output
-        u0 = design.K @ x0v + (design.Kw @ wh0 if compensate else 0.0)
-        if lim is not None and lim.u_max is not None:
-            u0 = np.clip(u0, -lim.u_max, lim.u_max)
-        z0 = np.concatenate([z0, u0])
+        atol = _default_atol(x0v, wh0, dist, tgrid)
+    integ = _integrator(z, t, rhs, tgrid, plugin, rtol, atol)
+    z0 = _initial_state(design, x0v, wh0, compensate, lim, z.shape[0])
     try:
         zf = np.array(integ(x0=z0)["xf"], dtype=np.float64)
     except RuntimeError as exc:
