@@ -219,7 +219,14 @@ def _add_bulk_args(p: argparse.ArgumentParser) -> None:
         help="run the bulk work on a Dask cluster: a scheduler's address (tcp://HOST:8786) or "
         "local:N (a LocalCluster of N worker processes, closed at the end)",
     )
-    g.add_argument("--chunk", type=int, metavar="N", help="cells (speeds for simulations) per task")
+    g.add_argument(
+        "--chunk",
+        type=int,
+        metavar="N",
+        help="work per task: uncertain cells with --uncertain, else grid speeds (each run of N "
+        "speeds its own joint problem: results change in their last bits); speeds for "
+        "simulations",
+    )
     g.add_argument(
         "--stream",
         metavar="FILE.parquet",

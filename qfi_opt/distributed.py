@@ -5,18 +5,27 @@ knows Dask and pyarrow (both imported only when used; ``pip install "qfi_opt[das
 certificate of every cell, a grid interval of speeds times a sub-box of the uncertain parameters
 (:mod:`qfi_opt.robust`): the cells are cut into chunks of ``chunk`` consecutive cells
 (interval-major, so a chunk is a run of speeds x boxes) and each chunk is certified by
-:func:`qfi_opt.robust.certify_cells` on a worker. :func:`qfi_opt.simulate_batch` is cut into
-chunks of ``chunk`` speeds, each simulated by the in-process function on a worker. What crosses
-to a worker is plain data: a :class:`~qfi_opt.robust.RobustProblem`, or the schedule without its
-model (CasADi objects do not pickle); the worker rebuilds the model from its built-in name or
-file (its hash checked) and caches it.
+:func:`qfi_opt.robust.certify_cells` on a worker. Without ``uncertain=``, ``chunk`` cuts the
+grid into runs of ``chunk`` consecutive speeds, and each run's pointwise stage (K, L and the
+certificate of every point, :func:`qfi_opt.schedule.grid.certify_points`) is one task
+(:func:`chunked_points`); the certificates between grid points and for a time-varying speed
+are then proven on the client over the whole grid, so an interval whose ends lie in two chunks
+is proven with the gains and Lyapunov matrices of both. :func:`qfi_opt.simulate_batch` is cut
+into chunks of ``chunk`` speeds, each simulated by the in-process function on a worker. What
+crosses to a worker is plain data: a :class:`~qfi_opt.robust.RobustProblem`, a run of grid
+points' matrices, or the schedule without its model (CasADi objects do not pickle); the worker
+rebuilds the model from its built-in name or file (its hash checked) and caches it.
 
 **Same answers.** Cells are independent and :func:`~qfi_opt.robust.certify_cells` is a pure
 function of one cell's data, and every speed of a batch is simulated on its own, so the results
 with a cluster are those of the same call without one, to the last bit (the tests compare them
-with exact equality). The nominal schedule (its LMIs are one block-diagonal Clarabel problem
-over the grid, whose arithmetic would change if the grid were cut) runs on the client, as
-without a cluster.
+with exact equality), whatever ``chunk``. The grid points are different: their LMIs are one
+block-diagonal Clarabel problem over all the points solved together, and a solve over fewer
+points takes other interior-point steps, so a schedule in chunks of speeds differs from the
+whole-grid one in the last bits of its gains and figures (every point still re-verified; e.g.
+L moves by ~1e-8 relative). Hence ``chunk=None`` (the default, also with a client) keeps the
+whole grid as one problem on the client, and a given ``chunk`` cuts the same runs with and
+without a cluster: the same ``chunk`` gives the same schedule to the last bit.
 
 **Streaming.** With ``stream=`` (a path or a :class:`Stream`), the cells' rows go to a Parquet
 file as the chunks finish (in order; row groups of at least ``_stream.ROW_GROUP`` rows); the client keeps only the
@@ -247,6 +256,53 @@ def certify_box(
         return [r for part in _chunks(p, box, chunk, client) for r in part]
 
     return robust_certificate(problem, box, run=run)
+
+
+# --- the grid points of a schedule ---------------------------------------------------------------
+def _stacked(parts: Sequence[Any]) -> Any:
+    """Per-point results of consecutive runs of grid points joined in grid order: arrays
+    concatenated along their first axis, tuples joined, dataclasses field by field."""
+    first = parts[0]
+    if isinstance(first, np.ndarray):
+        return np.concatenate(parts)
+    if isinstance(first, tuple):
+        return tuple(x for p in parts for x in p)
+    fields = first.__dataclass_fields__
+    return replace(first, **{k: _stacked([getattr(p, k) for p in parts]) for k in fields})
+
+
+def _points_span(points: Any) -> tuple[Array, Array, Any]:
+    """The work of one chunk of speeds (on a worker): K, L and the certificates there."""
+    from .schedule.grid import certify_points
+
+    return certify_points(points)
+
+
+def chunked_points(
+    points: Any, *, client: Any, chunk: int, progress: Callable[[float], None]
+) -> tuple[Array, Array, Any]:
+    """K, L and the certificates of every grid point of a schedule, in chunks of ``chunk``
+    consecutive speeds (on ``client``'s workers when given), each chunk its own joint problem
+    (its LMIs one block-diagonal Clarabel problem): the same chunks in this process and on a
+    cluster, so the same results to the last bit. A constant observer gain (one L for the whole
+    grid) is designed here from every chunk's K before the chunks are certified.
+    ``progress(fraction of the chunks done)``."""
+    runs = spans(points.A.shape[0], chunk)
+    if points.observer == "constant":
+        from .schedule.grid import _observer_gains
+
+        K = np.concatenate([points.take(a, b).feedback() for a, b in runs])
+        L = _observer_gains(points.A, points.B, points.Bw, K, "constant", points.opts)
+        points = replace(points, K=K, L=L)
+    parts = []
+    for part in _ordered(client, _points_span, ((points.take(a, b),) for a, b in runs)):
+        parts.append(part)
+        progress(len(parts) / len(runs))
+    return (
+        _stacked([p[0] for p in parts]),
+        _stacked([p[1] for p in parts]),
+        _stacked([p[2] for p in parts]),
+    )
 
 
 # --- batches of simulations -----------------------------------------------------------------------

@@ -92,6 +92,98 @@ def test_schedule_on_a_cluster_equals_in_process(model, client):
     assert [c.as_dict() for c in there.intervals] == [c.as_dict() for c in here.intervals]
 
 
+#: Five speeds in chunks of two: runs {0, 1}, {2, 3}, {4}, so grid intervals 1 and 3 have their
+#: ends in two chunks.
+PLAIN_GRID = np.linspace(10.0, 40.0, 5)
+PLAIN_CHUNK = 2
+
+
+def _plain(model, **kw):
+    return qfi_opt.schedule(model, "v", PLAIN_GRID, alpha=0.1, **kw)
+
+
+@pytest.fixture(scope="module")
+def plain_chunked(model):
+    return _plain(model, chunk=PLAIN_CHUNK)
+
+
+def _schedule_bits(s):
+    """Every field of a schedule to the last bit, apart from its model (the same object)."""
+    return tuple(_bits(getattr(s, f.name)) for f in dataclasses.fields(s) if f.name != "model")
+
+
+def test_plain_schedule_in_chunks_on_a_cluster_equals_in_process(model, client, plain_chunked):
+    """Without uncertain cars, chunk cuts the grid into runs of speeds, each designed and
+    certified as its own joint problem on a worker (both workers used): every gain, figure and
+    interval and the time-varying certificate equal those of the same chunks in this process."""
+    with dd.get_task_stream(client) as ts:
+        there = _plain(model, client=client, chunk=PLAIN_CHUNK)
+    tasks = [t for t in ts.data if "points_span" in t["key"]]
+    assert len(tasks) == 3 and len({t["worker"] for t in tasks}) == 2
+    assert _schedule_bits(there) == _schedule_bits(plain_chunked)
+    # a constant observer gain (one L for the whole grid, designed from every chunk's K)
+    here = _plain(model, chunk=PLAIN_CHUNK, observer="constant")
+    there = _plain(model, client=client, chunk=PLAIN_CHUNK, observer="constant")
+    assert _schedule_bits(there) == _schedule_bits(here)
+    assert (here.L == here.L[0]).all() and here.certified
+
+
+def test_plain_schedule_in_chunks_is_the_whole_grid_one_to_rounding(model, plain_chunked):
+    """The chunks' LMIs are solved apart, so the figures move in their last bits only; both
+    schedules are certified at every grid point, between them and for a time-varying speed.
+    Each chunk is the joint problem of its own speeds: chunk {2, 3} is the schedule over those
+    two speeds alone, to the last bit."""
+    whole = _plain(model)
+    for s in (whole, plain_chunked):
+        assert s.certified and s.verified.all() and s.time_varying is not None
+        assert s.time_varying.verified
+    for key, arr in _schedule_arrays(whole).items():
+        np.testing.assert_allclose(getattr(plain_chunked, key), arr, rtol=1e-6, err_msg=key)
+    for a, b in zip(whole.intervals, plain_chunked.intervals, strict=True):
+        assert (a.lo, a.hi, a.verified, a.matching) == (b.lo, b.hi, b.verified, b.matching)
+        np.testing.assert_allclose([b.error_gain, b.state_gain], [a.error_gain, a.state_gain],
+                                   rtol=1e-6)  # fmt: skip
+    alone = qfi_opt.schedule(model, "v", PLAIN_GRID[2:4], alpha=0.1)
+    for key, arr in _schedule_arrays(alone).items():
+        np.testing.assert_array_equal(getattr(plain_chunked, key)[2:4], arr, err_msg=key)
+
+
+def _rows(x, a: int, b: int):
+    """Per-point results (arrays, tuples, dataclasses of them) at points a..b-1."""
+    if isinstance(x, np.ndarray | tuple):
+        return x[a:b]
+    return dataclasses.replace(x, **{f.name: _rows(getattr(x, f.name), a, b)
+                                     for f in dataclasses.fields(x)})  # fmt: skip
+
+
+def test_an_interval_across_a_chunk_boundary_is_proven_with_both_ends(model, plain_chunked):
+    """Grid interval 1 has its left end in chunk {0, 1} and its right end in chunk {2, 3}: it is
+    proven on the client from both ends' gains and Lyapunov matrices (its certificate is the one
+    of that two-point grid with those two designs), the deployed gains in it interpolate the two
+    chunks' gains, and at every sampled speed in it the deployed loops decay at least as fast
+    as certified (spectral abscissa <= the certified beta)."""
+    from qfi_opt.schedule import _PlantIntervals
+    from qfi_opt.schedule.core import _Draft
+    from qfi_opt.schedule.intervals import _certify_intervals
+
+    s = plain_chunked
+    cert = s.intervals[1]
+    assert (cert.lo, cert.hi) == (PLAIN_GRID[1], PLAIN_GRID[2]) and cert.verified
+    two = _Draft(PLAIN_GRID[1:3], s.K[1:3], s.L[1:3], _rows(s.points, 1, 3), "scheduled",
+                 model.n, model.nw)  # fmt: skip
+    alone, _ = _certify_intervals(_PlantIntervals.build(model, "v"), two, 8)
+    assert {**alone[0].as_dict(), "matching": cert.matching} == cert.as_dict()
+    mid = 0.5 * (PLAIN_GRID[1] + PLAIN_GRID[2])
+    K, _, L = s.gains_at(mid)
+    np.testing.assert_allclose(K, 0.5 * (s.K[1] + s.K[2]), rtol=1e-12)
+    np.testing.assert_allclose(L, 0.5 * (s.L[1] + s.L[2]), rtol=1e-12)
+    for v in np.linspace(cert.lo, cert.hi, 9):
+        K, _, L = s.gains_at(v)
+        p = s.plant_at(v)
+        assert np.linalg.eigvals(p.A + p.B @ K).real.max() <= cert.beta0
+        assert np.linalg.eigvals(-L @ p.Bw).real.max() <= cert.beta
+
+
 def test_uncertain_schedule_on_a_cluster_equals_in_process(model, client, robust_here):
     """Every cell, interval and sub-box summary is the same to the last bit, with one cell per
     chunk on two workers (so the cells really are spread)."""
@@ -378,3 +470,33 @@ def test_report_on_a_cluster_equals_in_process(model, client, tmp_path: Path):
     assert here.verdict == there.verdict
     html = (tmp_path / "there" / "report.html").read_text()
     assert f"every cell's row in {cells}" in html
+
+
+def test_plain_report_and_sweep_in_chunks(model, client, plain_chunked, tmp_path: Path, capsys):
+    """report(..., client=, chunk=) and ``sweep --chunk`` without uncertain cars design the grid
+    in the same chunks of speeds as schedule(..., chunk=) in this process: certificate.json and
+    sweep.json hold that schedule's figures to the last bit."""
+    from qfi_opt.cli import main
+    from qfi_opt.output import jsonable
+
+    kw = {"alpha": 0.1, "t_final": 1.0, "dt": 0.05, "chunk": PLAIN_CHUNK}
+    # the model's own values, not the report's presets (the real car's wind area and centre)
+    same = {k: model.values[k] for k in model.module.REPORT_PARAMETERS}
+    qfi_opt.report(MODEL, PLAIN_GRID, out=tmp_path / "report", client=client, parameters=same,
+                   **kw)  # fmt: skip
+    data = json.loads((tmp_path / "report" / "certificate.json").read_text())
+    rows = plain_chunked.table()
+    keys = ("K", "L", "M", "error_gain", "state_gain")
+    assert [[r[k] for k in keys] for r in data["speeds"]] == [[r[k] for k in keys] for r in rows]
+    want = [[c.error_gain, c.state_gain, c.pieces] for c in plain_chunked.intervals]
+    assert [[c["error_gain"], c["state_gain"], c["pieces"]] for c in data["intervals"]] == want
+    speeds = f"{PLAIN_GRID[0]:g}:{PLAIN_GRID[-1]:g}:{PLAIN_GRID.size}"
+    out = tmp_path / "sweep"
+    args = ["sweep", MODEL, "--speeds", speeds, "--alpha", "0.1", "--chunk", str(PLAIN_CHUNK)]
+    assert main([*args, "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    data = json.loads((out / "sweep.json").read_text())
+    assert data["intervals"] == jsonable([c.as_dict() for c in plain_chunked.intervals])
+    assert [[r[k] for k in keys[1:]] for r in data["speeds"]] == [
+        [r[k] for k in keys[1:]] for r in rows
+    ]

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -15,7 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .. import lmi
 from ..arguments import checked, grid, instance, integer, matrix, one_of, optional, real
-from ..certify import certify_arrays
+from ..certify import CertificateArrays, Search, certify_arrays
 from ..design import check_weight, lqr_many
 from ..errors import AssumptionError, InfeasibleError, InputError, option
 from ..plant import MATCH_RTOL, LinearPlant, check_stabilizable
@@ -121,19 +121,44 @@ def _check_robust(
     return check_uncertain(plant, parameter, uncertain, nominal, splits)
 
 
-def _check_bulk(client: Any, chunk: int | None, stream: Any, box: Any) -> Any:
-    """None (the cells certified here, as one batch), or what certifies them in chunks, on a
-    cluster and/or streamed (:mod:`qfi_opt.distributed`); the options checked before work."""
+@dataclass(frozen=True)
+class _Bulk:
+    """How the bulk work runs: ``cells`` certifies the uncertain cars' cells (None: here, as one
+    batch); ``points`` the grid points in chunks of speeds (None: the whole grid as one joint
+    problem, here)."""
+
+    cells: Callable[[Any, Any], Any] | None = None
+    points: Callable[[_Points, Callable[[float], None]], Any] | None = None
+
+
+def _check_bulk(client: Any, chunk: int | None, stream: Any, box: Any) -> _Bulk:
+    """What certifies the cells (with ``uncertain``: ``chunk`` cells a task) or the grid points
+    (without: ``chunk`` speeds a task) in chunks, on a cluster and/or streamed
+    (:mod:`qfi_opt.distributed`); the options checked before any work. Without ``chunk`` the
+    grid points are one joint problem, with or without a client (chunks of speeds change the
+    LMIs' arithmetic, so their last bits: the client never changes a result, ``chunk`` may)."""
     if client is None and chunk is None and stream is None:
-        return None
-    from ..distributed import certify_box, check_bulk
+        return _Bulk()
+    from ..distributed import certify_box, check_bulk, chunked_points
 
     target = check_bulk(client, chunk, stream)
     if target is not None and box is None:
         raise InputError(
             f"{option('stream')} writes the uncertain cars' cells; give {option('uncertain')}"
         )
-    return lambda problem, box: certify_box(problem, box, client=client, chunk=chunk, stream=target)
+    if box is not None:
+        return _Bulk(
+            cells=lambda problem, box: certify_box(
+                problem, box, client=client, chunk=chunk, stream=target
+            )
+        )
+    if chunk is None:
+        return _Bulk()
+    return _Bulk(
+        points=lambda points, progress: chunked_points(
+            points, client=client, chunk=chunk, progress=progress
+        )
+    )
 
 
 def _weights(plant: SymbolicPlant, Q: ArrayLike | None, R: ArrayLike | None) -> tuple[Array, Array]:
@@ -196,8 +221,10 @@ def _state_feedback(
 
 
 def _observer_gains(
-    A: Array, B: Array, Bw: Array, K: Array, observer: str, opts: _Options
+    A: Array, B: Array, Bw: Array, K: Array, observer: str, opts: _Options, first: int = 0
 ) -> Array:
+    """L at every grid point (the observer LMIs, one block-diagonal solve); ``first``: the index
+    in the whole grid of the stack's first point (for the messages)."""
     N, n, nw = Bw.shape
     rates = -np.linalg.eigvals(A + B @ K).real.max(axis=1)
     decay, bound = opts.observer_decay, opts.max_observer_gain
@@ -207,7 +234,7 @@ def _observer_gains(
         what = "" if bound is None else f", ||L|| <= {bound:g}"
         for k, st in enumerate(res.status):
             lmi.raise_for_status(
-                st, f"observer-gain LMI at grid point {k} (decay {sigma[k]:.4g}{what})"
+                st, f"observer-gain LMI at grid point {first + k} (decay {sigma[k]:.4g}{what})"
             )
         return L
     # one L for all grid points: the LMI at a subsample of them, then every grid point checked
@@ -223,6 +250,82 @@ def _observer_gains(
     return np.broadcast_to(L, (N, nw, n)).copy()
 
 
+@dataclass(frozen=True, eq=False)
+class _Points:
+    """The pointwise stage over a run of grid points, as plain numpy data (what a worker is
+    sent): A, B, Bw and Kw = -B^+ Bw there (N first), the weights Q and R, the design options,
+    ``where`` (the points as messages name them) and ``first`` (the run's first index in the
+    whole grid); K and L when they are already designed (a constant L is one gain for the whole
+    grid, so it is designed from every point's K before the runs are certified)."""
+
+    A: Array
+    B: Array
+    Bw: Array
+    Kw: Array
+    Q: Array
+    R: Array
+    where: tuple[str, ...]
+    first: int
+    observer: str
+    opts: _Options
+    search: Search
+    K: Array | None = None
+    L: Array | None = None
+
+    def take(self, a: int, b: int) -> _Points:
+        """Points a..b-1 (of this run)."""
+
+        def cut(x: Array | None) -> Array | None:
+            return None if x is None else x[a:b]
+
+        return replace(
+            self, A=self.A[a:b], B=self.B[a:b], Bw=self.Bw[a:b], Kw=self.Kw[a:b],
+            where=self.where[a:b], first=self.first + a, K=cut(self.K), L=cut(self.L),
+        )  # fmt: skip
+
+    def feedback(self) -> Array:
+        """K at every point of the run (one joint problem with K_method="lmi")."""
+        if self.K is not None:
+            return self.K
+        return _state_feedback(self.A, self.B, self.Q, self.R, self.opts, list(self.where))
+
+    def gains(self) -> tuple[Array, Array]:
+        """K and L at every point of the run (the observer LMIs: one joint problem)."""
+        K = self.feedback()
+        if self.L is not None:
+            return K, self.L
+        return K, _observer_gains(self.A, self.B, self.Bw, K, self.observer, self.opts, self.first)
+
+    def certify(self, K: Array, L: Array) -> CertificateArrays:
+        """Every point's certificate (:func:`qfi_opt.certify.certify_arrays`), the state bound
+        withdrawn where B Kw + Bw is not proven rounding."""
+        raw = certify_arrays(self.A, self.B, self.Bw, K, self.Kw, L, search=self.search)
+        pts, _ = withdraw_unmatched_points(raw, self.B, self.Kw, self.Bw)
+        return pts
+
+
+def certify_points(points: _Points) -> tuple[Array, Array, CertificateArrays]:
+    """K, L and the certificates of a run of grid points: the work of one chunk of speeds (on
+    a worker with a cluster, :func:`qfi_opt.distributed.chunked_points`)."""
+    K, L = points.gains()
+    return K, L, points.certify(K, L)
+
+
+def _pointwise(
+    points: _Points, bulk: _Bulk, report: Callable[[float, str], None]
+) -> tuple[Array, Array, CertificateArrays]:
+    """K, L and the certificates at every grid point: the whole grid as one joint problem
+    (without ``chunk``, as always), or in chunks of speeds (:mod:`qfi_opt.distributed`)."""
+    if bulk.points is None:
+        K, L = points.gains()
+        report(0.25, "gains designed")
+        pts = points.certify(K, L)
+    else:
+        K, L, pts = bulk.points(points, lambda done: report(0.05 + 0.5 * done, "grid points"))
+    report(0.55, "grid points certified")
+    return K, L, pts
+
+
 def _design_and_certify(
     plant: SymbolicPlant,
     parameter: str,
@@ -236,7 +339,7 @@ def _design_and_certify(
     search: Literal["coarse", "full"],
     rate_bound: float | None,
     box: Any,
-    bulk: Any,
+    bulk: _Bulk,
     w_max: float | None,
     progress: Callable[[float, str], None] | None,
 ) -> Schedule:
@@ -249,11 +352,9 @@ def _design_and_certify(
     Kw = _check_assumptions(plant, parameter, g, A, B, Bw)  # before any work
     if box is not None:
         check_full_rank(B, g, parameter)
-    K = _state_feedback(A, B, Qm, Rm, opts, [f"{parameter} = {v:g}" for v in g])
-    L = _observer_gains(A, B, Bw, K, observer, opts)
-    report(0.25, "gains designed")
-    pts, _ = withdraw_unmatched_points(certify_arrays(A, B, Bw, K, Kw, L, search=search), B, Kw, Bw)
-    report(0.55, "grid points certified")
+    where = tuple(f"{parameter} = {v:g}" for v in g)
+    points = _Points(A, B, Bw, Kw, Qm, Rm, where, 0, observer, opts, search)
+    K, L, pts = _pointwise(points, bulk, report)
     draft = _Draft(g, K, L, pts, observer, plant.n, plant.nw)
     pi = _PlantIntervals.build(plant, parameter)
     intervals, pieces = _certify_intervals(pi, draft, depth)
@@ -266,7 +367,9 @@ def _design_and_certify(
         options = RobustOptions(alpha=alpha, w_max=w_max, depth=depth)
         gains, lyap = (K, L), (pts.closed_loop.P, pts.observer.P)
         problem = robust_problem(plant, parameter, g, gains, lyap, box, options)
-        robust = robust_certificate(problem, box) if bulk is None else bulk(problem, box)
+        robust = (
+            robust_certificate(problem, box) if bulk.cells is None else bulk.cells(problem, box)
+        )
         report(1.0, "uncertain cars certified")
     return Schedule(
         model=plant,
@@ -387,10 +490,17 @@ def schedule(
     splits : mapping NAME -> int, optional
         Cut each uncertain range into that many parts up front (the per-box results).
     client : dask.distributed.Client, optional
-        Certify the uncertain cars' cells on the cluster's workers, ``chunk`` cells per task
-        (:mod:`qfi_opt.distributed`); the results are those without a client, to the last bit.
+        Run the chunks on the cluster's workers (:mod:`qfi_opt.distributed`): the uncertain
+        cars' cells, or without ``uncertain`` the runs of ``chunk`` speeds; the results are
+        those of the same ``chunk`` without a client, to the last bit.
     chunk : int, optional
-        Cells per chunk (with or without a client).
+        With ``uncertain``: cells per chunk (32 with a client; the cells' results do not depend
+        on it). Without: grid points per chunk, each run of ``chunk`` consecutive speeds
+        designed and certified pointwise as its own joint problem (default: the whole grid as
+        one, with or without a client). The LMIs of a smaller problem take other solver steps,
+        so chunks change the gains and figures in their last bits (every point re-verified);
+        the intervals between grid points, chunk boundaries included, and the time-varying
+        certificate are proven over the whole grid from both ends' designs.
     stream : str, Path or qfi_opt.distributed.Stream, optional
         Write the cells to this Parquet file as their chunks finish (one row per grid interval
         x sub-box) and keep only their summaries (``Schedule.uncertain.cells`` is empty); for
