@@ -174,8 +174,8 @@ def _parse_splits(items: Sequence[str]) -> dict[str, int]:
 
 
 def _robust_options(args: argparse.Namespace) -> dict[str, Any]:
-    """``uncertain``, ``w_max`` and ``splits`` of ``schedule(...)`` / ``report(...)`` (only those
-    given, so that a run without --uncertain is the run of today)."""
+    """``uncertain``, ``w_max``, ``splits`` and ``refine`` of ``schedule(...)`` / ``report(...)``
+    (only those given, so that a run without --uncertain is the run of today)."""
     out: dict[str, Any] = {}
     if args.uncertain:
         out["uncertain"] = _parse_uncertain(args.uncertain)
@@ -183,6 +183,8 @@ def _robust_options(args: argparse.Namespace) -> dict[str, Any]:
         out["w_max"] = args.w_max
     if args.splits:
         out["splits"] = _parse_splits(args.splits)
+    if args.refine is not None:
+        out["refine"] = args.refine
     return out
 
 
@@ -208,6 +210,13 @@ def _add_robust_args(p: argparse.ArgumentParser) -> None:
         default=[],
         metavar="NAME=K",
         help="cut an uncertain range into K parts up front (per-box results; repeatable)",
+    )
+    g.add_argument(
+        "--refine",
+        type=int,
+        metavar="N",
+        help="bisections a proven piece may still take (within --depth) to tighten its state and "
+        "error bounds (default 8; 0: the bounds of the first proof)",
     )
 
 

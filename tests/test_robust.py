@@ -285,6 +285,32 @@ def test_scalar_plant_closed_form() -> None:
     assert _scalar_abscissa(bad, a, b) == pytest.approx(cex.car_abscissa, rel=1e-9)
 
 
+# --- refine: proven pieces bisected further for tighter bounds ---------------------------------
+REFINE_GRID = np.array([10.0, 25.0, 40.0])
+REFINE_BOX = {"m": (1400.0, 1600.0), "kf": (60000.0, 68000.0)}
+
+
+def test_refine_never_loosens_a_bound_and_zero_is_the_unrefined_one() -> None:
+    """More refinement tightens (here by several times) and never loosens a cell's state or
+    error bound; refine=0 bisects no proven piece for its bounds: its pieces are those of the
+    stability proof alone (no alpha and w_max: nothing to tighten), each bounded once."""
+    plant = load_model("four_wheel_steering")
+
+    def run(**kw: Any) -> Any:
+        return schedule(plant, "v", REFINE_GRID, uncertain=REFINE_BOX, depth=4, **kw).uncertain
+
+    coarse, fine = (run(alpha=ALPHA, w_max=W_MAX, refine=r) for r in (0, 2))
+    assert coarse.certified and fine.certified
+    assert (coarse.options.refine, fine.options.refine) == (0, 2)
+    for a, b in zip(coarse.cells, fine.cells, strict=True):
+        assert b.state_bound <= a.state_bound and b.error_bound <= a.error_bound
+        assert b.pieces >= a.pieces
+    assert fine.state_bound < 0.5 * coarse.state_bound
+    stability = run()
+    assert [c.pieces for c in coarse.cells] == [c.pieces for c in stability.cells]
+    assert all(math.isinf(c.state_bound) for c in stability.cells)
+
+
 # --- a box that cannot be proven ------------------------------------------------------------------
 def test_stable_box_without_enough_depth_is_not_proven() -> None:
     """Every sample is stable, so there is no counterexample, but one enclosure of the whole
@@ -401,6 +427,15 @@ def test_model_file_is_rebuilt_from_its_path_and_hash(tmp_path: Path) -> None:
         ({"m": (1400, 1600)}, {"splits": {"m": 0}}, "splits of m must be a positive integer"),
         ({"m": (1400, 1600)}, {"w_max": -1.0}, r"w_max \(the bound on \|\|w\|\|\) must be"),
         ({}, {}, r"uncertain must give at least one NAME with its \(LO, HI\)"),
+        (
+            {"m": (1400, 1600)},
+            {"refine": -1},
+            r"refine \(bisections of a proven piece to tighten "
+            r"its bounds\) must be an integer in \[0, 30\]; got -1",
+        ),
+        ({"m": (1400, 1600)}, {"refine": 31}, r"must be an integer in \[0, 30\]; got 31"),
+        ({"m": (1400, 1600)}, {"refine": 2.5}, "refine must be an integer; got 2.5"),
+        ({"m": (1400, 1600)}, {"refine": True}, "refine must be an integer; got a boolean"),
     ],
 )
 def test_bad_boxes_are_refused_before_any_work(
@@ -418,7 +453,7 @@ def test_bad_boxes_are_refused_before_any_work(
 
 def test_options_without_a_box_are_refused() -> None:
     plant = load_model("four_wheel_steering")
-    for extra in ({"nominal": {"m": 1500}}, {"w_max": 1.0}, {"splits": {"m": 2}}):
+    for extra in ({"nominal": {"m": 1500}}, {"w_max": 1.0}, {"splits": {"m": 2}}, {"refine": 2}):
         with pytest.raises(InputError, match=r"needs? uncertain \(a box of uncertain parameters"):
             schedule(plant, "v", GRID, **extra)  # type: ignore[arg-type]
 

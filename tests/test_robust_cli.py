@@ -71,6 +71,32 @@ def test_without_uncertain_nothing_changes(tmp_path: Path) -> None:
     assert "uncertain" not in json.loads((tmp_path / "s" / "sweep.json").read_text())
 
 
+def test_sweep_takes_refine(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--refine N reaches the cells' proofs: sweep.json's box is schedule(..., refine=N)'s."""
+    out = tmp_path / "sweep"
+    code = main(
+        ["sweep", "four_wheel_steering", "--speeds", SPEEDS, "--alpha", str(ALPHA),
+         "--uncertain", "m=1400:1600", "--w-max", str(W_MAX), "--depth", "3", "--refine", "0",
+         "--out", str(out)]
+    )  # fmt: skip
+    assert code == 0, capsys.readouterr().out
+    data = json.loads((out / "sweep.json").read_text())
+    s = schedule(
+        load_model("four_wheel_steering"), "v", GRID, alpha=ALPHA, uncertain={"m": BOX["m"]},
+        w_max=W_MAX, depth=3, refine=0,
+    )  # fmt: skip
+    assert data["uncertain"]["refine"] == 0
+    assert data["uncertain"] == json.loads(json.dumps(jsonable(s.uncertain.as_dict())))
+    # a value that is not a whole number: the parser's one line, status 2, nothing written
+    with pytest.raises(SystemExit) as stop:
+        main(["sweep", "four_wheel_steering", "--speeds", SPEEDS, "--uncertain", "m=1400:1600",
+              "--refine", "x", "--out", str(tmp_path / "never")])  # fmt: skip
+    assert stop.value.code == USAGE
+    err = capsys.readouterr().err
+    assert err == "qfi-opt sweep: error: argument --refine: invalid int value: 'x' (see --help)\n"
+    assert not (tmp_path / "never").exists()
+
+
 @pytest.mark.parametrize("command", ["sweep", "report"])
 @pytest.mark.parametrize(
     ("extra", "match"),
@@ -89,6 +115,12 @@ def test_without_uncertain_nothing_changes(tmp_path: Path) -> None:
         (["--w-max", "1"], "--w-max needs --uncertain"),
         (["--uncertain", "m=1300:1800", "--splits", "kf=2"], "--splits names 'kf', which is not"),
         (["--uncertain", "m=1300:1800", "--w-max", "-1"], "--w-max (the bound on ||w||) must be"),
+        (["--refine", "2"], "--refine needs --uncertain"),
+        (
+            ["--uncertain", "m=1300:1800", "--refine", "-1"],
+            "--refine (bisections of a proven piece to tighten its bounds) must be an integer in "
+            "[0, 30]; got -1",
+        ),
     ],
 )
 def test_bad_specs_are_one_line_errors(

@@ -460,6 +460,7 @@ def _simulate_and_write(
     search=one_of("coarse", "full"),
     rate_bound=optional(real),
     w_max=optional(real),
+    refine=optional(integer),
     dt_controller=optional(real),
 )
 def report(
@@ -490,6 +491,7 @@ def report(
     nominal: Mapping[str, float] | None = None,
     w_max: float | None = None,
     splits: Mapping[str, int] | None = None,
+    refine: int | None = None,
     dt_controller: float | None = None,
     client: Any = None,
     chunk: int | None = None,
@@ -526,7 +528,7 @@ def report(
         them; certificate.json records them under ``metadata.design``).
     progress : callable, optional
         progress(fraction, stage), as for :func:`qfi_opt.schedule`.
-    uncertain, nominal, w_max, splits
+    uncertain, nominal, w_max, splits, refine
         A box of uncertain parameters (``--uncertain NAME=LO:HI``), as :func:`qfi_opt.schedule`
         takes it: the gains are designed, and the cars simulated, at the nominal values, and the
         report certifies every car in the box (certificate.json's section ``uncertain``).
@@ -535,10 +537,11 @@ def report(
         certificate at every grid speed and its simulation at the three response speeds on the
         model's own f (t_final a whole number of periods).
     client, chunk, stream
-        A dask.distributed.Client for the bulk work (the uncertain cells and the grid's
-        simulations, ``chunk`` cells or speeds per task) and a Parquet file for the cells, as
-        :func:`qfi_opt.schedule` takes them (:mod:`qfi_opt.distributed`); the report is the same
-        with and without a cluster.
+        A dask.distributed.Client for the bulk work (the uncertain cells, or without them the
+        grid points' designs, and the grid's simulations: ``chunk`` cells or speeds per task)
+        and a Parquet file for the cells, as :func:`qfi_opt.schedule` takes them
+        (:mod:`qfi_opt.distributed`); the report is the same with and without a cluster for the
+        same ``chunk``.
 
     Returns
     -------
@@ -558,7 +561,7 @@ def report(
         observer_decay=observer_decay, K_method=K_method, state_decay=state_decay,
         max_observer_gain=max_observer_gain, depth=depth, search=search, rate_bound=rate_bound,
         progress=lambda fraction, stage: step(0.8 * fraction, stage),
-        uncertain=uncertain, nominal=nominal, w_max=w_max, splits=splits,
+        uncertain=uncertain, nominal=nominal, w_max=w_max, splits=splits, refine=refine,
         **bulk, stream=stream,
     )  # fmt: skip
     opts = (depth, search, rate_bound, observer_decay)

@@ -179,11 +179,10 @@ class RobustOptions:
     def __post_init__(self) -> None:
         for name, val in (("alpha", self.alpha), ("w_max", self.w_max)):
             if val is not None and not (math.isfinite(val) and val >= 0):
-                raise InputError(f"{name} must be finite and >= 0; got {val}")
-        if not (isinstance(self.depth, int) and 0 <= self.depth <= 30):
-            raise InputError(f"depth must be an integer in [0, 30]; got {self.depth}")
-        if not (isinstance(self.refine, int) and 0 <= self.refine <= 30):
-            raise InputError(f"refine must be an integer in [0, 30]; got {self.refine}")
+                raise InputError(f"{option(name)} must be finite and >= 0; got {val}")
+        for name, count in (("depth", self.depth), ("refine", self.refine)):
+            if isinstance(count, bool) or not (isinstance(count, int) and 0 <= count <= 30):
+                raise InputError(f"{option(name)} must be an integer in [0, 30]; got {count!r}")
 
 
 @dataclass(frozen=True)

@@ -96,29 +96,37 @@ def _check_options(
 def _check_robust(
     plant: SymbolicPlant,
     parameter: str,
+    alpha: float | None,
+    depth: int,
     uncertain: Mapping[str, Any] | None,
     nominal: Mapping[str, Any] | None,
     w_max: float | None,
     splits: Mapping[str, int] | None,
-) -> Any:
-    """The box of uncertain parameters (None without ``uncertain``), checked before any work."""
+    refine: int | None,
+) -> tuple[Any, RobustOptions | None]:
+    """The box of uncertain parameters and how its cells are certified (None, None without
+    ``uncertain``), checked before any work."""
     if uncertain is None:
-        if nominal is not None or w_max is not None or splits is not None:
-            given = [
-                k
-                for k, v in (("nominal", nominal), ("w_max", w_max), ("splits", splits))
-                if v is not None
-            ]
+        named = {"nominal": nominal, "w_max": w_max, "splits": splits, "refine": refine}
+        given = [k for k, v in named.items() if v is not None]
+        if given:
             raise InputError(
                 f"{' and '.join(option(k) for k in given)} {'needs' if len(given) == 1 else 'need'} "
                 f"{option('uncertain')} (a box of uncertain parameters NAME: (LO, HI))"
             )
-        return None
+        return None, None
     if w_max is not None and not (math.isfinite(w_max) and w_max >= 0):
         raise InputError(
             f"{option('w_max')} (the bound on ||w||) must be finite and >= 0; got {w_max}"
         )
-    return check_uncertain(plant, parameter, uncertain, nominal, splits)
+    if refine is not None and not 0 <= refine <= 30:
+        raise InputError(
+            f"{option('refine')} (bisections of a proven piece to tighten its bounds) must be an "
+            f"integer in [0, 30]; got {refine}"
+        )
+    box = check_uncertain(plant, parameter, uncertain, nominal, splits)
+    more = {} if refine is None else {"refine": refine}
+    return box, RobustOptions(alpha=alpha, w_max=w_max, depth=depth, **more)
 
 
 @dataclass(frozen=True)
@@ -339,8 +347,8 @@ def _design_and_certify(
     search: Literal["coarse", "full"],
     rate_bound: float | None,
     box: Any,
+    robust_options: RobustOptions | None,
     bulk: _Bulk,
-    w_max: float | None,
     progress: Callable[[float, str], None] | None,
 ) -> Schedule:
     """The work of :func:`schedule` once its inputs are checked: gains and certificates at the
@@ -363,10 +371,9 @@ def _design_and_certify(
     tv = time_varying_certificate(pi, draft, intervals, pieces, rate_bound)
     report(1.0 if box is None else 0.9, "time-varying certificate")
     robust = None
-    if box is not None:
-        options = RobustOptions(alpha=alpha, w_max=w_max, depth=depth)
+    if box is not None and robust_options is not None:
         gains, lyap = (K, L), (pts.closed_loop.P, pts.observer.P)
-        problem = robust_problem(plant, parameter, g, gains, lyap, box, options)
+        problem = robust_problem(plant, parameter, g, gains, lyap, box, robust_options)
         robust = (
             robust_certificate(problem, box) if bulk.cells is None else bulk.cells(problem, box)
         )
@@ -412,6 +419,7 @@ def _design_and_certify(
     search=one_of("coarse", "full"),
     rate_bound=optional(real),
     w_max=optional(real),
+    refine=optional(integer),
 )
 def schedule(
     plant: SymbolicPlant,
@@ -434,6 +442,7 @@ def schedule(
     nominal: Mapping[str, float] | None = None,
     w_max: float | None = None,
     splits: Mapping[str, int] | None = None,
+    refine: int | None = None,
     client: Any = None,
     chunk: int | None = None,
     stream: Any = None,
@@ -489,6 +498,13 @@ def schedule(
         Bound on ||w||: the robust state and error bounds need it together with ``alpha``.
     splits : mapping NAME -> int, optional
         Cut each uncertain range into that many parts up front (the per-box results).
+    refine : int, optional
+        Bisections a proven piece of a cell may still take (within ``depth``) to tighten its
+        state and error bounds while they exceed 1.25 times the cell's floor (default
+        :data:`qfi_opt.robust.problem.REFINE`, 8; 0: each piece keeps the bounds of the proof
+        that first succeeds). A piece's halves keep the better of their own and its bounds, so
+        a larger ``refine`` never loosens a bound; each level can double that piece's cost.
+        Needs ``uncertain``.
     client : dask.distributed.Client, optional
         Run the chunks on the cluster's workers (:mod:`qfi_opt.distributed`): the uncertain
         cars' cells, or without ``uncertain`` the runs of ``chunk`` speeds; the results are
@@ -509,11 +525,13 @@ def schedule(
     g = _check_grid(plant, parameter, grid)
     opts = _Options(K_method, state_decay, observer_decay, max_observer_gain)
     _check_options(observer, alpha, rate_bound, depth, opts)
-    box = _check_robust(plant, parameter, uncertain, nominal, w_max, splits)
+    box, robust_options = _check_robust(
+        plant, parameter, alpha, depth, uncertain, nominal, w_max, splits, refine
+    )
     bulk = _check_bulk(client, chunk, stream, box)
     if box is not None:  # the gains are designed at the nominal car
         plant = plant.with_values(**box.nominal_values)
     return _design_and_certify(
-        plant, parameter, g, Q, R, alpha, observer, opts, depth, search, rate_bound, box, bulk,
-        w_max, progress,
+        plant, parameter, g, Q, R, alpha, observer, opts, depth, search, rate_bound, box,
+        robust_options, bulk, progress,
     )  # fmt: skip
