@@ -502,9 +502,11 @@ def schedule(
         Bisections a proven piece of a cell may still take (within ``depth``) to tighten its
         state and error bounds while they exceed 1.25 times the cell's floor (default
         :data:`qfi_opt.robust.problem.REFINE`, 8; 0: each piece keeps the bounds of the proof
-        that first succeeds). A piece's halves keep the better of their own and its bounds, so
-        a larger ``refine`` never loosens a bound; each level can double that piece's cost.
-        Needs ``uncertain``.
+        that first succeeds). A piece's halves keep the smaller of their own and its bounds, so
+        more refinement tightens the bounds in practice (the tests check it never loosened one);
+        it is not a theorem cell by cell, because the costliest route (the vertex ellipsoids)
+        runs only on pieces that will not be bisected again. Each level can double the cost of
+        the pieces it bisects. Needs ``uncertain``.
     client : dask.distributed.Client, optional
         Run the chunks on the cluster's workers (:mod:`qfi_opt.distributed`): the uncertain
         cars' cells, or without ``uncertain`` the runs of ``chunk`` speeds; the results are
