@@ -5,10 +5,21 @@ Run from the repository root::
 
     python benchmarks/bench_distributed.py                      # 10 intervals x 100 x 100 = 10^5 cells
     python benchmarks/bench_distributed.py --speeds 3 --splits 4 3   # 2 x 4 x 3 = 24 cells
+    # 100 intervals x 32 x 32 = 102 400 small cells, 2 bisections, no refinement, 256 a chunk;
+    # --probe 9 first certifies 9 chunks spread over the grid and projects the full run's time
+    python benchmarks/bench_distributed.py --speeds 101 --splits 32 32 --depth 2 --refine 0 \
+        --chunk 256 --probe 9
+    # the same probe alone (a few seconds): is the full run affordable here?
+    python benchmarks/bench_distributed.py --speeds 101 --splits 32 32 --depth 2 --refine 0 \
+        --chunk 256 --probe 9 --probe-only
 
 Model: ``four_wheel_steering``, the nominal schedule over ``--speeds`` speeds in [5, 60] m/s
 (alpha = 0.1), uncertain m in [1300, 1800] kg and kf in [51200, 70400] N/rad cut into
-``--splits`` sub-boxes, w_max = 1e-3, ``--depth`` bisections per cell. The nominal schedule is
+``--splits`` sub-boxes, w_max = 1e-3, ``--depth`` bisections per cell (``--refine`` of them for
+tighter bounds of proven pieces; default that of :class:`qfi_opt.robust.RobustOptions`). With
+``--probe K``, K chunks spread evenly over the grid (cells of low and high speeds cost
+differently) are certified first, in this process, for the CPU time per cell and the projected
+time of the full run in one process and on the workers. The nominal schedule is
 made once; then the cells (intervals x sub-boxes) are certified by
 ``qfi_opt.distributed.certify_box`` with ``--chunk`` cells per chunk, streamed to a Parquet file:
 
@@ -71,7 +82,8 @@ def _problem(args: argparse.Namespace) -> tuple[Any, Any]:
     grid = np.linspace(5.0, 60.0, args.speeds)
     s = qfi_opt.schedule(model, "v", grid, alpha=0.1)
     box = check_uncertain(model, "v", BOX, None, dict(zip(BOX, args.splits, strict=True)))
-    options = RobustOptions(alpha=0.1, w_max=1e-3, depth=args.depth)
+    more = {} if args.refine is None else {"refine": args.refine}
+    options = RobustOptions(alpha=0.1, w_max=1e-3, depth=args.depth, **more)
     lyap = (s.points.closed_loop.P, s.points.observer.P)
     return robust_problem(s.model, "v", grid, (s.K, s.L), lyap, box, options), box
 
@@ -149,6 +161,29 @@ def _client_share(rob: Any, problem: Any, box: Any, chunk: int, out: Path) -> tu
     return cpu, proc_status_mib("VmHWM")["VmHWM"] - base
 
 
+def _probe(problem: Any, box: Any, args: argparse.Namespace, cells: int) -> float:
+    """CPU seconds per cell over ``args.probe`` chunks spread evenly over the cells (after one
+    untimed chunk that builds the model's functions); prints the projection of the full run."""
+    from qfi_opt.robust import certify_cells
+
+    certify_cells(problem, distributed.cell_slice(problem.grid, box, 0, 1))
+    starts = np.linspace(0, max(0, cells - args.chunk), args.probe).round().astype(int)
+    done, cpu, statuses = 0, 0.0, {}
+    for a in starts:
+        part = distributed.cell_slice(problem.grid, box, int(a), min(int(a) + args.chunk, cells))
+        c0 = time.process_time()
+        for r in certify_cells(problem, part):
+            statuses[r.status] = statuses.get(r.status, 0) + 1
+        cpu += time.process_time() - c0
+        done += len(part)
+    per = cpu / done
+    print(f"probe: {done} cells in {args.probe} chunks of {args.chunk}: {per * 1e3:.2f} ms CPU per "
+          f"cell ({', '.join(f'{n} {k}' for k, n in sorted(statuses.items()))}); the full "
+          f"{cells} cells: ~{cells * per:.0f} s CPU in one process, ~{cells * per / args.workers:.0f}"
+          f" s on {args.workers} workers with a core each")  # fmt: skip
+    return per
+
+
 def _same(a: Any, b: Any) -> bool:
     """The two certificates' plain data equal, but for the names of their files."""
     da, db = a.as_dict(), b.as_dict()
@@ -162,6 +197,9 @@ def main() -> None:
     p.add_argument("--speeds", type=int, default=11, help="grid speeds (intervals + 1)")
     p.add_argument("--splits", type=int, nargs=2, default=[100, 100], metavar=("M", "KF"))
     p.add_argument("--depth", type=int, default=8)
+    p.add_argument("--refine", type=int, default=None, help="default RobustOptions' (8)")
+    p.add_argument("--probe", type=int, default=0, metavar="K", help="probe K chunks first")
+    p.add_argument("--probe-only", action="store_true", help="stop after the probe")
     p.add_argument("--chunk", type=int, default=distributed.DEFAULT_CELL_CHUNK)
     p.add_argument("--workers", type=int, default=2)
     args = p.parse_args()
@@ -171,7 +209,12 @@ def main() -> None:
     problem, box = _problem(args)
     cells = (args.speeds - 1) * math.prod(args.splits)
     print(f"{cells} cells = {args.speeds - 1} intervals x {args.splits[0]} x {args.splits[1]} "
-          f"sub-boxes, depth {args.depth}, chunk {args.chunk}")  # fmt: skip
+          f"sub-boxes, depth {args.depth}, refine {problem.options.refine}, "
+          f"chunk {args.chunk}")  # fmt: skip
+    if args.probe:
+        _probe(problem, box, args, cells)
+    if args.probe_only:
+        return
     with tempfile.TemporaryDirectory() as tmp:
         here = _in_process(problem, box, args.chunk, Path(tmp))
         there = _on_cluster(problem, box, args, Path(tmp))
