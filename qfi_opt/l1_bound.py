@@ -76,7 +76,7 @@ class _State:
     total: Array
 
 
-def _chunk(
+def _recursion(
     E: Enclosure,
     hull: Enclosure,
     A: Enclosure,
@@ -87,9 +87,10 @@ def _chunk(
     h: Array,
     steps: int,
     st: _State,
-) -> _State:
-    """``steps`` steps of the module's recursion from ``st``, adding the integral over them
-    (the bounds of :func:`l1_lyapunov`, computed batched after the recursion)."""
+) -> tuple[dict[str, Enclosure], Array, _State]:
+    """``steps`` steps of the module's recursion from ``st``: per step k (axis 1) the enclosures
+    ``cphi`` of C Phi_k, ``hull`` of C Phi_k exp(A [0, h]) G, ``start`` of C Phi_k G and ``end``
+    of C Phi_k (I + h A) G, the radii eps_k (N, steps), and the state after the last step."""
     n = E.mid.shape[1]
     with np.errstate(all="ignore"):
         delta = norm2_upper(Enclosure(np.zeros_like(E.rad), E.rad))
@@ -111,18 +112,57 @@ def _chunk(
             rho = norm2_upper(Enclosure(np.zeros_like(prod.rad), prod.rad))
             eps = (contract * eps + M * (norm2_upper(Phi) * delta + rho) * _UP) * _UP + TINY
         Phi = prod.mid
-    nrm = {k: spectral_norm_upper(_stack(v)) for k, v in parts.items()}
+    stacked = {k: _stack(v) for k, v in parts.items()}
+    return stacked, np.stack(eps_k, 1), _State(Phi, eps, st.total)
+
+
+def _step_terms(
+    parts: dict[str, Enclosure],
+    eps_k: Array,
+    hull: Enclosure,
+    A: Enclosure,
+    C: Array,
+    G: Array,
+    M: Array,
+    h: Array,
+) -> dict[str, Array]:
+    """Per step (N, steps): ``rem``, the bound ||C Phi_k|| ||G|| a^2 h^3 e^{a h} / 6 on the
+    integral of the second-order remainder, and ``err``, h ||C|| M eps_k ||hull|| ||G|| (the
+    error e_k of Phi_k), both added to every bound of the step (:func:`l1_lyapunov`)."""
     nC, nG = _norm(C), _norm(G)
     with np.errstate(all="ignore"):
         a = norm2_upper(A)
+        rem = (a * a * h**3 * np.exp(a * h) / 6.0 * _UP * _UP)[:, None]
+        cphi = spectral_norm_upper(parts["cphi"])
+        hk = h[:, None]
+        err = hk * nC * M[:, None] * eps_k * norm2_upper(hull)[:, None] * nG * _UP
+        return {"rem": cphi * nG * rem * _UP, "err": err}
+
+
+def _chunk(
+    E: Enclosure,
+    hull: Enclosure,
+    A: Enclosure,
+    C: Array,
+    G: Array,
+    M: Array,
+    beta: Array,
+    h: Array,
+    steps: int,
+    st: _State,
+) -> _State:
+    """``steps`` steps of the module's recursion from ``st``, adding the integral over them
+    (the bounds of :func:`l1_lyapunov`, computed batched after the recursion)."""
+    parts, eps_k, st = _recursion(E, hull, A, C, G, M, beta, h, steps, st)
+    terms = _step_terms(parts, eps_k, hull, A, C, G, M, h)
+    nrm = {k: spectral_norm_upper(parts[k]) for k in ("hull", "start", "end")}
+    with np.errstate(all="ignore"):
         hk = h[:, None]
         upper = hk * nrm["hull"]
-        rem = (a * a * h**3 * np.exp(a * h) / 6.0 * _UP * _UP)[:, None]
-        trap = (0.5 * hk * (nrm["start"] + nrm["end"]) * _UP + nrm["cphi"] * nG * rem) * _UP
-        err = hk * nC * M[:, None] * np.stack(eps_k, 1) * norm2_upper(hull)[:, None] * nG * _UP
-        per_step = np.minimum(upper, trap) * _UP + err
+        trap = (0.5 * hk * (nrm["start"] + nrm["end"]) * _UP + terms["rem"]) * _UP
+        per_step = np.minimum(upper, trap) * _UP + terms["err"]
         total = st.total + per_step.sum(axis=1) * (1.0 + (steps + 2) * U * 2)
-    return _State(Phi, eps, total * _UP)
+    return _State(st.phi, st.eps, total * _UP)
 
 
 def _norm(X: Array) -> float:
