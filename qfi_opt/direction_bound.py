@@ -1,0 +1,382 @@
+"""The reachable worst case sup_{||c|| = 1} int_0^inf ||G' exp(A' s) C' c|| ds, bounded from above.
+
+For z' = A z + G d, ||d|| <= alpha, the reachable worst case of ||C z|| is alpha sup_c f(c),
+f(c) = int_0^inf ||H(s)' c|| ds with H(s) = C exp(A s) G (the proof of Theorem 2(b) with the
+impulse response of (15); :mod:`qfi_opt.worst_case` reaches it). The L1 bound of
+:mod:`qfi_opt.l1_bound` is int ||H(s)|| ds, the operator norm inside the integral: above
+sup_c f(c) by up to sqrt(rank) when the response rotates. Here:
+
+1. The step enclosures of :func:`qfi_opt.l1_bound._recursion` give, for every y,
+   f(y) <= U(y) = sum_k [h/2 (||S_k' y|| + ||E_k' y||) + r_k ||y||] + tau ||y||, with S_k, E_k
+   the enclosures of H at the ends of step k after its second-order expansion (the integrand is
+   convex along the step), r_k its remainder and error radius and tau the tail bound; every
+   term in outward rounding.
+2. f is convex, positively homogeneous and even. The directions are covered by the cones over
+   boxes Q on the faces y_i = 1 of the cube. For a box with vertices v_j and centre m, every
+   y in cone(Q) with ||y|| <= 1 lies in conv(0, v_j ||m|| / (m . v_j)) (as m . y / ||m|| <= 1),
+   so sup over those y of f <= max_j U(v_j) ||m|| / (m . v_j): the loss is 1 / cos of the
+   box's angular radius (second order), not ||v_j|| / min ||y||.
+3. Branch and bound: the box of largest bound is split along its widest side until that bound
+   is within ``tol`` of the best value of f found (box centres, then an ascent), or a budget of
+   splits is spent. The maximum bound over the boxes left is sound at any stop.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .l1_bound import CHUNK, H_RATE, TAIL_RTOL, _recursion, _State, _step_terms, _tail
+from .verify import TINY, Enclosure, exact, gamma, norm2_upper
+
+if TYPE_CHECKING:
+    from .certify import DecayBounds
+
+__all__ = ["DirectionSup", "direction_sup", "l1_direction_gains", "step_enclosures"]
+
+Array = NDArray[np.float64]
+
+#: Steps whose operator-norm contributions add up to at most this fraction of the L1 bound are
+#: bounded by that contribution times ||y|| (sound; saves work on the decayed part).
+LUMP_RTOL = 1e-3
+#: Branch and bound: stop once the largest box bound is within TOL of the best value found ...
+TOL = 0.02
+#: ... or after this many box splits.
+MAX_SPLITS = 1500
+#: Boxes split per round (their new vertices are bounded in one batch).
+BATCH = 32
+#: Output dimensions above this get no direction-wise bound (a box has 2^(p-1) vertices).
+MAX_DIM = 8
+#: Box coordinates are integers over 2^DEPTH (exact in float64).
+DEPTH = 40
+#: Entries of the (batch, steps, channels) arrays formed at once.
+BLOCK = 2_000_000
+
+
+def _inflate(x: Array, k: int) -> Array:
+    """A nonnegative figure computed with k roundings, raised to stay an upper bound (two more
+    roundings: the factor's and the product's)."""
+    return x * (1.0 + gamma(k + 2)) + TINY
+
+
+@dataclass(frozen=True)
+class Steps:
+    """The enclosures of one impulse response H(s) = C exp(A s) G of :func:`step_enclosures`.
+
+    ``S``, ``E``: (K, p, q) enclosures of C Phi_k G and C Phi_k (I + h A) G (the ends of step
+    k, length h); ``coef``: (K,) the coefficient of ||y|| per step; ``tail``: the rest, a
+    coefficient of ||y|| too (the tail and the lumped steps); ``l1``: the operator-norm bound.
+    """
+
+    h: float
+    S: Enclosure
+    E: Enclosure
+    coef: Array
+    tail: float
+    l1: float
+
+
+def _radius(X: Enclosure, p: int) -> Array:
+    """rad + gamma(p) |mid|, rounded up: covers X.rad and the rounding of y' X.mid (p terms)."""
+    return _inflate(X.rad + gamma(p) * np.abs(X.mid), 4)
+
+
+def step_enclosures(
+    A: Enclosure,
+    C: Array,
+    G: Array,
+    M: float,
+    beta: float,
+    P: Array,
+    T: float,
+    *,
+    steps: int,
+    max_steps: int,
+) -> Steps | None:
+    """The step enclosures of H(s) = C exp(A s) G for one A (an enclosure (1, n, n)) with a
+    proven decay certificate (M, beta, P) (as :func:`qfi_opt.l1_bound.l1_lyapunov`, same
+    step h), until the tail is below TAIL_RTOL of the sum, T or ``max_steps``; None if not finite.
+    """
+    from .certify import _expm_step, _inf_norm_upper
+
+    n = A.mid.shape[1]
+    Mv, bv, Pv = np.array([M]), np.array([beta]), P[None]
+    with np.errstate(all="ignore"):
+        h = np.minimum(np.minimum(T / steps, H_RATE / norm2_upper(A)), 0.5 / _inf_norm_upper(A))
+    if not (np.isfinite(h[0]) and h[0] > 0):
+        return None
+    E, hull = _expm_step(A, h)
+    st = _State(np.eye(n)[None], np.zeros(1), np.zeros(1))
+    got: list[tuple[dict[str, Enclosure], dict[str, Array]]] = []
+    done, total = 0, 0.0
+    while done < max_steps:
+        parts, eps_k, st = _recursion(E, hull, A, C, G, Mv, bv, h, CHUNK, st)
+        terms = _step_terms(parts, eps_k, hull, A, C, G, Mv, h)
+        got.append((parts, terms))
+        done += CHUNK
+        total += float(_operator(parts, terms, float(h[0])).sum())
+        tail = float(_tail(st, C, G, Mv, bv, Pv)[0])
+        if not math.isfinite(tail + total) or tail <= TAIL_RTOL * total or done * h[0] >= T:
+            break
+    if not math.isfinite(tail + total):
+        return None
+    cat = {
+        k: Enclosure(
+            *(np.concatenate([getattr(g[0][k], a)[0] for g in got]) for a in ("mid", "rad"))
+        )
+        for k in ("start", "end")
+    }
+    coef = np.concatenate([(g[1]["rem"] + g[1]["err"])[0] for g in got])
+    return _lump(float(h[0]), cat["start"], cat["end"], _inflate(coef, 2), tail)
+
+
+def _operator(parts: dict[str, Enclosure], terms: dict[str, Array], h: float) -> Array:
+    """Per step, the trapezoid bound with operator norms (what :mod:`qfi_opt.l1_bound` sums)."""
+    from .l1_bound import spectral_norm_upper
+
+    nrm = spectral_norm_upper(parts["start"]) + spectral_norm_upper(parts["end"])
+    return _inflate(0.5 * h * nrm + terms["rem"] + terms["err"], 4)
+
+
+def _lump(h: float, S: Enclosure, E: Enclosure, coef: Array, tail: float) -> Steps:
+    """Steps sorted by operator-norm contribution; the smallest, adding up to LUMP_RTOL of the
+    whole, moved into the coefficient of ||y|| (||H' y|| <= ||H|| ||y||)."""
+    nS = norm2_upper(Enclosure(S.mid, S.rad))
+    nE = norm2_upper(Enclosure(E.mid, E.rad))
+    each = _inflate(0.5 * h * (nS + nE) + coef, 4)
+    l1 = float(_inflate(np.array(each.sum() + tail), each.size + 4))
+    order = np.argsort(each)
+    small = np.cumsum(each[order]) <= LUMP_RTOL * l1
+    drop, keep = order[small], np.sort(order[~small])
+    rest = float(_inflate(np.array(each[drop].sum() + tail), drop.size + 4))
+    p = S.mid.shape[1]
+    S2 = Enclosure(S.mid[keep], _radius(Enclosure(S.mid[keep], S.rad[keep]), p))
+    E2 = Enclosure(E.mid[keep], _radius(Enclosure(E.mid[keep], E.rad[keep]), p))
+    return Steps(h, S2, E2, coef[keep], rest, l1)
+
+
+def upper(st: Steps, Y: Array) -> Array:
+    """U(y) >= f(y) for each row y of Y (B, p), in outward rounding: with the radii of
+    :func:`_radius`, ||X' y|| <= || |fl(y' X.mid)| + |y|' X.rad || for every X in the step's
+    enclosure, bounded by :func:`qfi_opt.verify.norm2_upper`."""
+    Y = np.asarray(Y, dtype=np.float64)
+    K, p, q = st.S.mid.shape
+    ny = norm2_upper(exact(Y[:, None, :]))
+    out = np.empty(Y.shape[0])
+    rows = max(1, BLOCK // max(1, K * q))
+    for a in range(0, Y.shape[0], rows):
+        y = Y[a : a + rows]
+        ay = np.abs(y)
+        s = np.zeros((y.shape[0], K))
+        for X in (st.S, st.E):
+            mid = np.einsum("bp,kpq->bkq", y, X.mid)
+            rad = _inflate(np.einsum("bp,kpq->bkq", ay, X.rad), 2 * p + 4)
+            s += norm2_upper(Enclosure(mid[..., None, :], rad[..., None, :]))
+        terms = _inflate(0.5 * st.h * s + st.coef * ny[a : a + rows, None], 4)
+        total = terms.sum(axis=1) + st.tail * ny[a : a + rows]
+        out[a : a + rows] = _inflate(total, K + 8)
+    return np.where(np.isfinite(out), out, math.inf)
+
+
+def estimate(st: Steps, Y: Array) -> tuple[Array, Array]:
+    """Float estimates of f(y) (the trapezoid sum of the midpoints, no tail) and of its gradient
+    sum_k h/2 (X_k X_k' y / ||X_k' y||) for each row y of Y (not a bound: for the search)."""
+    val = np.zeros(Y.shape[0])
+    grad = np.zeros_like(Y)
+    for X in (st.S.mid, st.E.mid):
+        v = np.einsum("bp,kpq->bkq", Y, X)
+        nv = np.linalg.norm(v, axis=2)
+        val += 0.5 * st.h * nv.sum(axis=1)
+        w = np.divide(v, nv[..., None], out=np.zeros_like(v), where=nv[..., None] > 0)
+        grad += 0.5 * st.h * np.einsum("bkq,kpq->bp", w, X)
+    return val, grad
+
+
+def _ascend(st: Steps, c: Array, iters: int = 30) -> tuple[float, Array]:
+    """c <- grad f(c) / ||grad f(c)|| (never decreases a convex, positively homogeneous f) from
+    the unit c; the best value and direction."""
+    best, best_c = -math.inf, c
+    for _ in range(iters):
+        val, g = estimate(st, c[None])
+        if val[0] <= best * (1.0 + 1e-12):
+            break
+        best, best_c = float(val[0]), c
+        ng = np.linalg.norm(g[0])
+        if not ng > 0:
+            break
+        c = g[0] / ng
+    return best, best_c
+
+
+def _start(st: Steps) -> tuple[float, Array]:
+    """The best ascent from the axes and the leading eigenvectors of sum_k S_k S_k'."""
+    p = st.S.mid.shape[1]
+    gram = np.einsum("kpq,krq->pr", st.S.mid, st.S.mid)
+    _, vecs = np.linalg.eigh(gram)
+    starts = np.vstack([np.eye(p), vecs[:, ::-1][:, :2].T])
+    vals, _ = estimate(st, starts)
+    return max((_ascend(st, starts[k]) for k in np.argsort(vals)[::-1][:3]), key=lambda r: r[0])
+
+
+@dataclass(frozen=True)
+class DirectionSup:
+    """The result of :func:`direction_sup`: ``upper`` is proven (>= sup_c f(c)); ``lower`` the
+    best float value of f found (at ``direction``); ``converged`` whether upper <= (1 + tol)
+    lower was reached within the budget; ``splits`` the boxes split."""
+
+    upper: float
+    lower: float
+    direction: Array
+    splits: int
+    converged: bool
+
+
+@dataclass(frozen=True)
+class _Box:
+    """A box {y_face = 1, lo_j <= y_j 2^DEPTH <= hi_j} on a face of the cube (other coords j)."""
+
+    face: int
+    lo: tuple[int, ...]
+    hi: tuple[int, ...]
+
+
+def _point(face: int, ints: Array) -> Array:
+    """The points y with y_face = 1 and the other coordinates ints / 2^DEPTH (exact), (B, p)."""
+    ints = np.atleast_2d(np.asarray(ints, dtype=np.float64))
+    return np.insert(np.ldexp(ints, -DEPTH), face, 1.0, axis=1)
+
+
+def _corners(box: _Box) -> list[tuple[int, tuple[int, ...]]]:
+    """The keys (face, integer coordinates) of the box's vertices."""
+    return [(box.face, c) for c in itertools.product(*zip(box.lo, box.hi, strict=True))]
+
+
+def _bound(box: _Box, cache: dict[tuple[int, tuple[int, ...]], float]) -> float:
+    """max_j U(v_j) ||m|| / (m . v_j), rounded up (module docstring, step 2); inf where some
+    m . v_j is not proven positive."""
+    keys = _corners(box)
+    V = _point(box.face, np.array([k[1] for k in keys], dtype=np.float64).reshape(len(keys), -1))
+    m = _point(box.face, (np.array(box.lo, dtype=np.float64) + np.array(box.hi)) / 2.0)
+    dot = exact(V) @ exact(m.T)  # (vertices, 1), with its rounding radius
+    low = dot.mid[:, 0] - dot.rad[:, 0]
+    low = low - np.abs(low) * gamma(2) - TINY
+    if not (low > 0).all():
+        return math.inf
+    nm = float(norm2_upper(exact(m))[()])
+    vals = np.array([cache[k] for k in keys])
+    return float(_inflate(np.max(vals * nm / low), 4))
+
+
+def _split(box: _Box) -> tuple[_Box, _Box] | None:
+    """The two halves along the widest side (None when the box is a point)."""
+    if not box.lo:
+        return None
+    widths = np.array(box.hi) - np.array(box.lo)
+    j = int(np.argmax(widths))
+    if widths[j] < 2:
+        return None
+    mid = (box.lo[j] + box.hi[j]) // 2
+    hi1 = (*box.hi[:j], mid, *box.hi[j + 1 :])
+    lo2 = (*box.lo[:j], mid, *box.lo[j + 1 :])
+    return _Box(box.face, box.lo, hi1), _Box(box.face, lo2, box.hi)
+
+
+class _Search:
+    """The boxes (a heap by bound), the bounds U at the vertices seen, and the best f found."""
+
+    def __init__(self, st: Steps) -> None:
+        self.st = st
+        self.cache: dict[tuple[int, tuple[int, ...]], float] = {}
+        self.heap: list[tuple[float, int, _Box]] = []
+        self.count = 0
+        self.lower, self.direction = _start(st)
+
+    def add(self, boxes: list[_Box]) -> None:
+        """Bound the boxes (their new vertices in one batch) and push them; the box centres'
+        values of f raise the best found (with an ascent from a better one)."""
+        new = sorted({k for b in boxes for k in _corners(b)} - self.cache.keys())
+        for face in {k[0] for k in new}:
+            keys = [k for k in new if k[0] == face]
+            ints = np.array([k[1] for k in keys], dtype=np.float64).reshape(len(keys), -1)
+            self.cache.update(zip(keys, upper(self.st, _point(face, ints)), strict=True))
+        for b in boxes:
+            self.count += 1
+            heapq.heappush(self.heap, (-_bound(b, self.cache), self.count, b))
+        centres = np.vstack(
+            [_point(b.face, (np.array(b.lo, float) + np.array(b.hi)) / 2.0) for b in boxes]
+        )
+        centres /= np.linalg.norm(centres, axis=1, keepdims=True)
+        vals, _ = estimate(self.st, centres)
+        k = int(np.argmax(vals))
+        if vals[k] > self.lower:
+            self.lower, self.direction = _ascend(self.st, centres[k])
+
+    @property
+    def top(self) -> float:
+        return -self.heap[0][0]
+
+
+def direction_sup(st: Steps, *, tol: float = TOL, max_splits: int = MAX_SPLITS) -> DirectionSup:
+    """A proven upper bound on sup_{||c|| = 1} f(c) (module docstring): branch and bound over
+    the boxes of the p faces y_i = 1 of the cube (f is even), until the largest box bound is
+    within ``tol`` of the best f found or ``max_splits`` boxes have been split."""
+    p = st.S.mid.shape[1]
+    full = tuple([-(2**DEPTH)] * (p - 1)), tuple([2**DEPTH] * (p - 1))
+    search = _Search(st)
+    search.add([_Box(i, *full) for i in range(p)])
+    splits = 0
+    while search.top > (1.0 + tol) * search.lower and splits < max_splits:
+        todo = []
+        while search.heap and len(todo) < BATCH and search.top > (1.0 + tol) * search.lower:
+            todo.append(heapq.heappop(search.heap))
+        halves = [_split(b[2]) for b in todo]
+        if any(h is None for h in halves):  # a point: nothing left to refine
+            for b in todo:
+                heapq.heappush(search.heap, b)
+            break
+        search.add([c for h in halves if h is not None for c in h])
+        splits += len(todo)
+    top = search.top
+    return DirectionSup(
+        top, search.lower, search.direction, splits, top <= (1.0 + tol) * search.lower
+    )
+
+
+def l1_direction_gains(
+    A: Enclosure, G: Array, C: Array, decay: DecayBounds, *, tol: float = TOL
+) -> Array:
+    """Proven upper bounds on sup_{||c|| = 1} int_0^inf ||G' exp(A' s) C' c|| ds for each A of
+    the stack (the reachable worst case of ||C z|| for z' = A z + G d, ||d|| <= 1): never above
+    the operator-norm L1 bound of the same steps. The decay certificate is re-proven from its P
+    (:func:`qfi_opt.certify.verify_decay`) as in :func:`qfi_opt.certify.l1_gains`; inf where
+    that fails, where C has more than MAX_DIM rows, or where the steps are not finite."""
+    from .certify import L1_MAX_STEPS, L1_STEPS, verify_decay
+
+    out = np.full(A.mid.shape[0], math.inf)
+    if C.shape[0] > MAX_DIM:
+        return out
+    decay = verify_decay(A, decay.P, "L1 tail")
+    with np.errstate(all="ignore"):
+        T_all = np.log(1e4 * decay.M) / np.abs(decay.beta)
+    ok = decay.verified & (decay.beta < 0) & np.isfinite(T_all) & (T_all > 0)
+    for i in np.flatnonzero(ok):
+        st = step_enclosures(
+            Enclosure(A.mid[i : i + 1], A.rad[i : i + 1]),
+            C,
+            G,
+            float(decay.M[i]),
+            float(decay.beta[i]),
+            decay.P[i],
+            float(T_all[i]),
+            steps=L1_STEPS,
+            max_steps=L1_MAX_STEPS,
+        )
+        if st is not None:
+            out[i] = min(direction_sup(st, tol=tol).upper, st.l1)
+    return out
