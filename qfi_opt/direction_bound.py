@@ -46,7 +46,7 @@ Array = NDArray[np.float64]
 #: bounded by that contribution times ||y|| (sound; saves work on the decayed part).
 LUMP_RTOL = 1e-3
 #: Branch and bound: stop once the largest box bound is within TOL of the best value found ...
-TOL = 0.02
+TOL = 0.05
 #: ... or after this many box splits.
 MAX_SPLITS = 1500
 #: Boxes split per round (their new vertices are bounded in one batch).
@@ -69,22 +69,27 @@ def _inflate(x: Array, k: int) -> Array:
 class Steps:
     """The enclosures of one impulse response H(s) = C exp(A s) G of :func:`step_enclosures`.
 
-    ``S``, ``E``: (K, p, q) enclosures of C Phi_k G and C Phi_k (I + h A) G (the ends of step
-    k, length h); ``coef``: (K,) the coefficient of ||y|| per step; ``tail``: the rest, a
-    coefficient of ||y|| too (the tail and the lumped steps); ``l1``: the operator-norm bound.
+    Per step k of length h, (K, p, q) enclosures ``S``, ``E`` of C Phi_k G and C Phi_k (I + h A) G
+    (its ends after the second-order expansion) and ``H`` of C Phi_k exp(A [0, h]) G (the step's
+    hull), their radii raised by :func:`_radius`; (K,) coefficients of ||y||: ``rem`` (the
+    expansion's remainder) and ``err`` (the error radius of Phi_k); ``tail``: the rest (the tail
+    beyond the steps and the lumped steps), a coefficient of ||y|| too; ``l1`` the operator-norm
+    bound of the same steps.
     """
 
     h: float
     S: Enclosure
     E: Enclosure
-    coef: Array
+    H: Enclosure
+    rem: Array
+    err: Array
     tail: float
     l1: float
 
 
-def _radius(X: Enclosure, p: int) -> Array:
-    """rad + gamma(p) |mid|, rounded up: covers X.rad and the rounding of y' X.mid (p terms)."""
-    return _inflate(X.rad + gamma(p) * np.abs(X.mid), 4)
+def _radius(X: Enclosure, p: int) -> Enclosure:
+    """X with rad + gamma(p) |mid|, rounded up: covers X.rad and the rounding of y' X.mid."""
+    return Enclosure(X.mid, _inflate(X.rad + gamma(p) * np.abs(X.mid), 4))
 
 
 def step_enclosures(
@@ -113,73 +118,92 @@ def step_enclosures(
         return None
     E, hull = _expm_step(A, h)
     st = _State(np.eye(n)[None], np.zeros(1), np.zeros(1))
-    got: list[tuple[dict[str, Enclosure], dict[str, Array]]] = []
-    done, total = 0, 0.0
+    got: list[dict[str, Enclosure]] = []
+    done, total, tail = 0, 0.0, math.inf
     while done < max_steps:
         parts, eps_k, st = _recursion(E, hull, A, C, G, Mv, bv, h, CHUNK, st)
         terms = _step_terms(parts, eps_k, hull, A, C, G, Mv, h)
-        got.append((parts, terms))
+        parts = {**parts, "rem": exact(terms["rem"]), "err": exact(terms["err"])}
+        got.append({k: Enclosure(v.mid[0], v.rad[0]) for k, v in parts.items()})
         done += CHUNK
-        total += float(_operator(parts, terms, float(h[0])).sum())
+        total += float(_lumps(got[-1], float(h[0])).sum())
         tail = float(_tail(st, C, G, Mv, bv, Pv)[0])
         if not math.isfinite(tail + total) or tail <= TAIL_RTOL * total or done * h[0] >= T:
             break
     if not math.isfinite(tail + total):
         return None
     cat = {
-        k: Enclosure(
-            *(np.concatenate([getattr(g[0][k], a)[0] for g in got]) for a in ("mid", "rad"))
-        )
-        for k in ("start", "end")
+        k: Enclosure(*(np.concatenate([getattr(g[k], a) for g in got]) for a in ("mid", "rad")))
+        for k in got[0]
     }
-    coef = np.concatenate([(g[1]["rem"] + g[1]["err"])[0] for g in got])
-    return _lump(float(h[0]), cat["start"], cat["end"], _inflate(coef, 2), tail)
+    return _lump(float(h[0]), cat, tail)
 
 
-def _operator(parts: dict[str, Enclosure], terms: dict[str, Array], h: float) -> Array:
-    """Per step, the trapezoid bound with operator norms (what :mod:`qfi_opt.l1_bound` sums)."""
+def _lumps(parts: dict[str, Enclosure], h: float) -> Array:
+    """Per step, the operator-norm bound of :mod:`qfi_opt.l1_bound` (||H' y|| <= ||H|| ||y||)."""
     from .l1_bound import spectral_norm_upper
 
-    nrm = spectral_norm_upper(parts["start"]) + spectral_norm_upper(parts["end"])
-    return _inflate(0.5 * h * nrm + terms["rem"] + terms["err"], 4)
+    with np.errstate(all="ignore"):
+        nS, nE = spectral_norm_upper(parts["start"]), spectral_norm_upper(parts["end"])
+        nH = spectral_norm_upper(parts["hull"])
+        trap = _inflate(0.5 * h * (nS + nE) + parts["rem"].mid, 3)
+        return _inflate(np.minimum(h * nH, trap) + parts["err"].mid, 3)
 
 
-def _lump(h: float, S: Enclosure, E: Enclosure, coef: Array, tail: float) -> Steps:
+def _lump(h: float, parts: dict[str, Enclosure], tail: float) -> Steps:
     """Steps sorted by operator-norm contribution; the smallest, adding up to LUMP_RTOL of the
-    whole, moved into the coefficient of ||y|| (||H' y|| <= ||H|| ||y||)."""
-    nS = norm2_upper(Enclosure(S.mid, S.rad))
-    nE = norm2_upper(Enclosure(E.mid, E.rad))
-    each = _inflate(0.5 * h * (nS + nE) + coef, 4)
+    whole, moved into the coefficient of ||y||."""
+    each = _lumps(parts, h)
     l1 = float(_inflate(np.array(each.sum() + tail), each.size + 4))
     order = np.argsort(each)
     small = np.cumsum(each[order]) <= LUMP_RTOL * l1
     drop, keep = order[small], np.sort(order[~small])
     rest = float(_inflate(np.array(each[drop].sum() + tail), drop.size + 4))
-    p = S.mid.shape[1]
-    S2 = Enclosure(S.mid[keep], _radius(Enclosure(S.mid[keep], S.rad[keep]), p))
-    E2 = Enclosure(E.mid[keep], _radius(Enclosure(E.mid[keep], E.rad[keep]), p))
-    return Steps(h, S2, E2, coef[keep], rest, l1)
+    p = parts["start"].mid.shape[1]
+    enc = {
+        k: _radius(Enclosure(parts[k].mid[keep], parts[k].rad[keep]), p)
+        for k in ("start", "end", "hull")
+    }
+    rem, err = parts["rem"].mid[keep], parts["err"].mid[keep]
+    return Steps(h, enc["start"], enc["end"], enc["hull"], rem, err, rest, l1)
+
+
+def _flat(X: Enclosure) -> tuple[Array, Array]:
+    """The (p, K q) matrices of an enclosure (K, p, q), so that y' X_k for all k is one product."""
+    K, p, q = X.mid.shape
+    return tuple(
+        np.ascontiguousarray(a.transpose(1, 0, 2).reshape(p, K * q)) for a in (X.mid, X.rad)
+    )  # type: ignore[return-value]
+
+
+def _row_norms(X: tuple[Array, Array], q: int, y: Array, ay: Array) -> Array:
+    """Upper bounds on ||X_k' y|| for every X_k in the enclosure (radii of :func:`_radius`, as
+    :func:`_flat`), (B, K): || |fl(y' X.mid)| + |y|' X.rad ||, rounding and underflow covered."""
+    p = y.shape[1]
+    mid = y @ X[0]
+    rad = _inflate(ay @ X[1], 2 * p + 4)
+    big = np.abs(mid) + rad
+    sq = np.square(big).reshape(y.shape[0], -1, q).sum(axis=2)
+    return _inflate(np.sqrt(sq), q + 4) + math.sqrt(q) * 2.0**-530
 
 
 def upper(st: Steps, Y: Array) -> Array:
-    """U(y) >= f(y) for each row y of Y (B, p), in outward rounding: with the radii of
-    :func:`_radius`, ||X' y|| <= || |fl(y' X.mid)| + |y|' X.rad || for every X in the step's
-    enclosure, bounded by :func:`qfi_opt.verify.norm2_upper`."""
+    """U(y) >= f(y) for each row y of Y (B, p), in outward rounding: per step the smaller of
+    h ||H_k' y|| and h/2 (||S_k' y|| + ||E_k' y||) + rem_k ||y||, plus err_k ||y||, and the
+    tail times ||y|| (module docstring, step 1)."""
     Y = np.asarray(Y, dtype=np.float64)
-    K, p, q = st.S.mid.shape
+    K, _p, q = st.S.mid.shape
+    S, E, H = _flat(st.S), _flat(st.E), _flat(st.H)
     ny = norm2_upper(exact(Y[:, None, :]))
     out = np.empty(Y.shape[0])
     rows = max(1, BLOCK // max(1, K * q))
     for a in range(0, Y.shape[0], rows):
-        y = Y[a : a + rows]
+        y, n_y = Y[a : a + rows], ny[a : a + rows, None]
         ay = np.abs(y)
-        s = np.zeros((y.shape[0], K))
-        for X in (st.S, st.E):
-            mid = np.einsum("bp,kpq->bkq", y, X.mid)
-            rad = _inflate(np.einsum("bp,kpq->bkq", ay, X.rad), 2 * p + 4)
-            s += norm2_upper(Enclosure(mid[..., None, :], rad[..., None, :]))
-        terms = _inflate(0.5 * st.h * s + st.coef * ny[a : a + rows, None], 4)
-        total = terms.sum(axis=1) + st.tail * ny[a : a + rows]
+        trap = 0.5 * st.h * (_row_norms(S, q, y, ay) + _row_norms(E, q, y, ay)) + st.rem * n_y
+        hull = st.h * _row_norms(H, q, y, ay)
+        terms = _inflate(np.minimum(_inflate(trap, 3), hull) + st.err * n_y, 3)
+        total = terms.sum(axis=1) + st.tail * n_y[:, 0]
         out[a : a + rows] = _inflate(total, K + 8)
     return np.where(np.isfinite(out), out, math.inf)
 
@@ -187,14 +211,16 @@ def upper(st: Steps, Y: Array) -> Array:
 def estimate(st: Steps, Y: Array) -> tuple[Array, Array]:
     """Float estimates of f(y) (the trapezoid sum of the midpoints, no tail) and of its gradient
     sum_k h/2 (X_k X_k' y / ||X_k' y||) for each row y of Y (not a bound: for the search)."""
+    K, p, q = st.S.mid.shape
     val = np.zeros(Y.shape[0])
     grad = np.zeros_like(Y)
     for X in (st.S.mid, st.E.mid):
-        v = np.einsum("bp,kpq->bkq", Y, X)
+        flat = X.transpose(1, 0, 2).reshape(p, K * q)
+        v = (Y @ flat).reshape(Y.shape[0], K, q)
         nv = np.linalg.norm(v, axis=2)
         val += 0.5 * st.h * nv.sum(axis=1)
         w = np.divide(v, nv[..., None], out=np.zeros_like(v), where=nv[..., None] > 0)
-        grad += 0.5 * st.h * np.einsum("bkq,kpq->bp", w, X)
+        grad += 0.5 * st.h * (w.reshape(Y.shape[0], K * q) @ flat.T)
     return val, grad
 
 
