@@ -805,10 +805,13 @@ class CertificateArrays:
     verified: NDArray[np.bool_]
     error_l1_gain: Array
     state_l1_gain: Array
+    error_dir_gain: Array
+    state_dir_gain: Array
 
     @property
     def state_gain(self) -> Array:
-        return np.minimum(np.minimum(self.cascade_gain, self.ellipsoid.gain), self.state_l1_gain)
+        l1 = np.minimum(self.state_l1_gain, self.state_dir_gain)
+        return np.minimum(np.minimum(self.cascade_gain, self.ellipsoid.gain), l1)
 
 
 def certify_arrays(
@@ -825,8 +828,10 @@ def certify_arrays(
 ) -> CertificateArrays:
     """Certify a stack of designs (arrays with the stack's length first), per unit alpha.
 
-    ``tight`` also computes the L1 bounds of :func:`l1_gains` (the tightest rigorous bounds here,
-    for the error and for the state of the closed loop (15)).
+    ``tight`` also computes the L1 bounds of :func:`l1_gains` for the error and for the state of
+    the closed loop (15), and their direction-wise refinements of
+    :func:`qfi_opt.direction_bound.l1_direction_gains` (sup over unit c of int ||H(s)' c|| ds, the
+    reachable worst case, instead of int ||H(s)|| ds; the tightest rigorous bounds here).
     """
     AK = exact(A) + exact(B) @ exact(K)
     F = -(exact(L) @ exact(Bw))
@@ -851,15 +856,9 @@ def certify_arrays(
         ell = Ellipsoids(
             np.full(N, np.inf), np.zeros((N, n + Bw.shape[2], n + Bw.shape[2])), np.full(N, np.nan)
         )
-    err_l1 = np.full(N, np.inf)
-    state_l1 = np.full(N, np.inf)
+    gains = {k: np.full(N, np.inf) for k in ("err_l1", "state_l1", "err_dir", "state_dir")}
     if tight:
-        eye_w = np.eye(nw)
-        err_l1 = l1_gains(F, -eye_w, eye_w, obs)
-        cl_z = decay_bounds(Acl, search=search)  # a slow rate would need too many steps
-        G = np.vstack([np.zeros((n, nw)), -eye_w])
-        C = np.hstack([np.eye(n), np.zeros((n, nw))])
-        state_l1 = l1_gains(Acl, G, C, cl_z)
+        gains = _tight_gains(F, Acl, obs, n, search)
     return CertificateArrays(
         obs,
         cl,
@@ -869,9 +868,35 @@ def certify_arrays(
         mismatch,
         nbkw,
         obs.verified & cl.verified,
-        err_l1,
-        state_l1,
+        gains["err_l1"],
+        gains["state_l1"],
+        gains["err_dir"],
+        gains["state_dir"],
     )
+
+
+def _tight_gains(
+    F: Enclosure, Acl: Enclosure, obs: DecayBounds, n: int, search: Search
+) -> dict[str, Array]:
+    """The L1 gains of :func:`l1_gains` and their direction-wise refinements
+    (:func:`qfi_opt.direction_bound.l1_direction_gains`) for the error (eq. (5): F = -L Bw,
+    G = -I, C = I) and the state of the closed loop (15) (z = [x; e], G = [0; -I], C = [I, 0])."""
+    from .direction_bound import l1_direction_gains
+
+    nw = F.mid.shape[1]
+    eye_w = np.eye(nw)
+    cl_z = decay_bounds(Acl, search=search)  # a slow rate would need too many steps
+    G = np.vstack([np.zeros((n, nw)), -eye_w])
+    C = np.hstack([np.eye(n), np.zeros((n, nw))])
+    err_dir = np.full(F.mid.shape[0], np.inf)
+    if nw >= 2:  # one channel: the direction is +-1, the L1 bound itself
+        err_dir = l1_direction_gains(F, -eye_w, eye_w, obs)
+    return {
+        "err_l1": l1_gains(F, -eye_w, eye_w, obs),
+        "state_l1": l1_gains(Acl, G, C, cl_z),
+        "err_dir": err_dir,
+        "state_dir": l1_direction_gains(Acl, G, C, cl_z),
+    }
 
 
 @dataclass(frozen=True, eq=False)
@@ -1038,6 +1063,19 @@ def _residual_bounds(
     ]
 
 
+def _error_l1(arr: CertificateArrays, alpha: float, notes: list[str]) -> float:
+    """alpha times the smaller of the error's L1 gain and its direction-wise refinement, with a
+    note naming the refinement when it is the one used."""
+    l1, by_dir = float(arr.error_l1_gain[0]), float(arr.error_dir_gain[0])
+    if by_dir < l1:
+        notes.append(
+            "error_bound_l1 is the direction-wise L1 bound (sup over unit c of "
+            "int ||exp(-Bw' L' s) c|| ds); the operator-norm one is "
+            f"{_times(alpha, l1):.6g}"
+        )
+    return _times(alpha, min(l1, by_dir))
+
+
 def _times(alpha: float, gain: float) -> float:
     """alpha * gain, rounded up; inf when the gain is not proven."""
     return alpha * gain * _UP if math.isfinite(gain) else math.inf
@@ -1096,6 +1134,7 @@ def _state_bounds(
             notes.append(f"state bound assumes ||w|| <= w_max = {w_max:g}")
     if design.matched and tight:
         bounds["l1"] = _times(alpha, float(arr.state_l1_gain[0]))
+        bounds["l1_direction"] = _times(alpha, float(arr.state_dir_gain[0]))
     if design.matched and ellipsoid:
         gain = float(arr.ellipsoid.gain[0])
         bounds["ellipsoid"] = _times(alpha, gain)
@@ -1165,8 +1204,11 @@ def certify(
     ellipsoid : bool
         Also compute the invariant-ellipsoid state bound.
     tight : bool
-        Also compute the L1 bounds of :func:`l1_gains` (usually the tightest rigorous state bound, a few
-        tenths of a second): ``error_bound_l1`` and ``state_bounds["l1"]``.
+        Also compute the L1 bounds of :func:`l1_gains` (``state_bounds["l1"]``) and their
+        direction-wise refinements (:func:`qfi_opt.direction_bound.l1_direction_gains`,
+        ``state_bounds["l1_direction"]``: within a few per cent of the reachable worst case; a
+        few seconds). ``error_bound_l1`` is the smaller of the two for the error (a note says when
+        it is the direction-wise one).
 
     Returns
     -------
@@ -1220,7 +1262,7 @@ def certify(
         w_max=w_max,
         BKw_norm=float(arr.BKw_norm[0]),
         residual_gain=residual_gain if design.matched else float(arr.mismatch_gain[0]),
-        error_bound_l1=_times(alpha, float(arr.error_l1_gain[0])) if tight else None,
+        error_bound_l1=_error_l1(arr, alpha, notes) if tight else None,
         verified=verified,
         notes=tuple(notes),
     )

@@ -48,7 +48,7 @@ LUMP_RTOL = 1e-3
 #: Branch and bound: stop once the largest box bound is within TOL of the best value found ...
 TOL = 0.05
 #: ... or after this many box splits.
-MAX_SPLITS = 1500
+MAX_SPLITS = 1000
 #: Boxes split per round (their new vertices are bounded in one batch).
 BATCH = 32
 #: Output dimensions above this get no direction-wise bound (a box has 2^(p-1) vertices).
@@ -358,7 +358,7 @@ def direction_sup(st: Steps, *, tol: float = TOL, max_splits: int = MAX_SPLITS) 
     search.add([_Box(i, *full) for i in range(p)])
     splits = 0
     while search.top > (1.0 + tol) * search.lower and splits < max_splits:
-        todo = []
+        todo: list[tuple[float, int, _Box]] = []
         while search.heap and len(todo) < BATCH and search.top > (1.0 + tol) * search.lower:
             todo.append(heapq.heappop(search.heap))
         halves = [_split(b[2]) for b in todo]

@@ -136,6 +136,7 @@ def withdraw_unmatched_points(
         pts,
         cascade_gain=inf_at(pts.cascade_gain),
         state_l1_gain=inf_at(pts.state_l1_gain),
+        state_dir_gain=inf_at(pts.state_dir_gain),
         ellipsoid=ell,
     )
     return out, bad
