@@ -6,8 +6,11 @@ non-normal (a large strictly upper part added to A), a third with a user-given L
 :func:`qfi_opt.worst_case_disturbance` (its ``reachable``), and the ratios printed are
 "before": the bounds with the L1 bound of entrywise interval powers (``method="entrywise"``,
 the closed loop's decay certificate by the Lyapunov equation alone, as before), and "after":
-``certify(..., tight=True)`` (the L1 bound in the Lyapunov norm, :mod:`qfi_opt.l1_bound`).
-The error bound is min(Theorem 1, L1), the state bound min(cascade, ellipsoid, L1).
+``certify(..., tight=True)`` (the L1 bound in the Lyapunov norm, :mod:`qfi_opt.l1_bound`, and
+its direction-wise refinement, :mod:`qfi_opt.direction_bound`). The error bound is
+min(Theorem 1, L1), the state bound min(cascade, ellipsoid, L1, L1 by direction); "x: no dir"
+is the state bound without the direction-wise one (the previous ``tight=True``). The time of
+``certify(..., tight=True)`` per plant is printed at the end.
 
 ``--4ws``: the table below for the 4WS over 5-60 m/s.
 
@@ -40,6 +43,7 @@ import _common
 
 import argparse
 import math
+import time
 
 import numpy as np
 import scipy.integrate
@@ -185,7 +189,7 @@ def random_plants(count: int) -> None:
     """Print per plant and summary ratios before / after (see the module docstring)."""
     head = (
         f"{'n':>2} {'nw':>2} {'kind':>9} | {'err before':>10} {'after':>7} | {'x before':>9} "
-        f"{'after':>7} | {'Thm 1':>7} {'x: ell':>7} {'x: L1':>7}"
+        f"{'after':>7} | {'Thm 1':>7} {'x: ell':>7} {'x: L1':>7} {'no dir':>7} {'x: dir':>7}"
     )
     print(f"certified bound / reachable worst case (alpha = 1), {count} random matched plants")
     print(head)
@@ -193,8 +197,11 @@ def random_plants(count: int) -> None:
     kinds = ("random", "nonnormal", "jordan L")
     rows = []
     wrapped = [0, 0]  # state L1 bounds inf or above 1e3 x the worst case: before, after
+    seconds = []
     for k, d in enumerate(_plants(count)):
+        t0 = time.perf_counter()
         c = qfi_opt.certify(d, alpha=ALPHA, tight=True)
+        seconds.append(time.perf_counter() - t0)
         p = d.plant
         s = -max(
             np.linalg.eigvals(-d.L @ p.Bw).real.max(), np.linalg.eigvals(p.A + p.B @ d.K).real.max()
@@ -215,12 +222,14 @@ def random_plants(count: int) -> None:
             c.error_bound / re,
             c.state_bounds["ellipsoid"] / rx,
             c.state_bounds["l1"] / rx,
+            min(v for key, v in c.state_bounds.items() if key != "l1_direction") / rx,
+            c.state_bounds["l1_direction"] / rx,
         )
         rows.append(row)
         kind = kinds[k % 3] if not (k % 3 == 2 and p.nw < 2) else "random"
         print(
             f"{p.n:2d} {p.nw:2d} {kind:>9} | {row[0]:10.4f} {row[1]:7.4f} | {row[2]:9.4f} "
-            f"{row[3]:7.4f} | {row[4]:7.4f} {row[5]:7.4f} {row[6]:7.4f}"
+            f"{row[3]:7.4f} | {row[4]:7.4f} {row[5]:7.4f} {row[6]:7.4f} {row[7]:7.4f} {row[8]:7.4f}"
         )
     arr = np.array(rows)
     print("-" * len(head))
@@ -228,9 +237,11 @@ def random_plants(count: int) -> None:
         v = f(arr, axis=0)
         print(
             f"{name:>15} | {v[0]:10.4f} {v[1]:7.4f} | {v[2]:9.4f} {v[3]:7.4f} | {v[4]:7.4f} "
-            f"{v[5]:7.4f} {v[6]:7.4f}"
+            f"{v[5]:7.4f} {v[6]:7.4f} {v[7]:7.4f} {v[8]:7.4f}"
         )
     print(f"state L1 bound inf or > 1e3 x the worst case: before {wrapped[0]}, after {wrapped[1]}")
+    sec = np.array(seconds)
+    print(f"certify(tight=True) per plant: median {np.median(sec):.2f} s, max {sec.max():.2f} s")
     print("targets: state median <= 1.10, max <= 1.30; error max <= 1.30; every ratio >= 1")
     if (arr < 1.0 - 2e-3).any():
         raise SystemExit("a certified bound is below the reachable worst case: UNSOUND")
