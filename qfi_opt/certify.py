@@ -858,7 +858,8 @@ def certify_arrays(
         )
     gains = {k: np.full(N, np.inf) for k in ("err_l1", "state_l1", "err_dir", "state_dir")}
     if tight:
-        gains = _tight_gains(F, Acl, obs, n, search)
+        Q = np.where(np.isfinite(ell.gain)[:, None, None], ell.Q, np.nan)
+        gains = _tight_gains(F, Acl, obs, n, search, Q)
     return CertificateArrays(
         obs,
         cl,
@@ -876,11 +877,12 @@ def certify_arrays(
 
 
 def _tight_gains(
-    F: Enclosure, Acl: Enclosure, obs: DecayBounds, n: int, search: Search
+    F: Enclosure, Acl: Enclosure, obs: DecayBounds, n: int, search: Search, Q: Array
 ) -> dict[str, Array]:
     """The L1 gains of :func:`l1_gains` and their direction-wise refinements
     (:func:`qfi_opt.direction_bound.l1_direction_gains`) for the error (eq. (5): F = -L Bw,
-    G = -I, C = I) and the state of the closed loop (15) (z = [x; e], G = [0; -I], C = [I, 0])."""
+    G = -I, C = I) and the state of the closed loop (15) (z = [x; e], G = [0; -I], C = [I, 0];
+    Q its proven invariant ellipsoids, NaN where none, for the direction-wise tail)."""
     from .direction_bound import l1_direction_gains
 
     nw = F.mid.shape[1]
@@ -895,7 +897,7 @@ def _tight_gains(
         "err_l1": l1_gains(F, -eye_w, eye_w, obs),
         "state_l1": l1_gains(Acl, G, C, cl_z),
         "err_dir": err_dir,
-        "state_dir": l1_direction_gains(Acl, G, C, cl_z),
+        "state_dir": l1_direction_gains(Acl, G, C, cl_z, Q=Q),
     }
 
 

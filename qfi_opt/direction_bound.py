@@ -32,8 +32,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from .l1_bound import CHUNK, H_RATE, TAIL_RTOL, _recursion, _State, _step_terms, _tail
-from .verify import TINY, Enclosure, exact, gamma, norm2_upper
+from .l1_bound import CHUNK, H_RATE, _recursion, _State, _step_terms, _tail
+from .verify import TINY, Enclosure, exact, gamma, max_eig_upper, norm2_upper
 
 if TYPE_CHECKING:
     from .certify import DecayBounds
@@ -45,6 +45,9 @@ Array = NDArray[np.float64]
 #: Steps whose operator-norm contributions add up to at most this fraction of the L1 bound are
 #: bounded by that contribution times ||y|| (sound; saves work on the decayed part).
 LUMP_RTOL = 1e-3
+#: The steps stop once the tail bound is below this fraction of their sum (it is kept in the
+#: bound; the L1 bound's TAIL_RTOL is stricter, for a figure that is not searched).
+TAIL_STOP = 1e-3
 #: Branch and bound: stop once the largest box bound is within TOL of the best value found ...
 TOL = 0.05
 #: ... or after this many box splits.
@@ -66,15 +69,35 @@ def _inflate(x: Array, k: int) -> Array:
 
 
 @dataclass(frozen=True)
+class Tail:
+    """A bound on int_t^inf ||H(s)' y|| ds beyond the steps: the smaller of ``op`` ||y|| (the
+    tail of :func:`qfi_opt.l1_bound._tail`) and, given a proven invariant ellipsoid Q of
+    z' = A z + G d (:func:`qfi_opt.certify.ellipsoid_bounds`), sqrt(y' R y) + ``err`` ||y||
+    with R the enclosure of C Phi Q Phi' C' (:func:`_ellipsoid_tail`)."""
+
+    op: float
+    R: Enclosure | None = None
+    err: float = math.inf
+
+    @property
+    def largest(self) -> float:
+        """The tail bound for the worst unit y."""
+        if self.R is None:
+            return self.op
+        big = float(np.sqrt(max(float(max_eig_upper(self.R.sym())), 0.0)))
+        return min(self.op, float(_inflate(np.array(big + self.err), 4)))
+
+
+@dataclass(frozen=True)
 class Steps:
     """The enclosures of one impulse response H(s) = C exp(A s) G of :func:`step_enclosures`.
 
     Per step k of length h, (K, p, q) enclosures ``S``, ``E`` of C Phi_k G and C Phi_k (I + h A) G
     (its ends after the second-order expansion) and ``H`` of C Phi_k exp(A [0, h]) G (the step's
     hull), their radii raised by :func:`_radius`; (K,) coefficients of ||y||: ``rem`` (the
-    expansion's remainder) and ``err`` (the error radius of Phi_k); ``tail``: the rest (the tail
-    beyond the steps and the lumped steps), a coefficient of ||y|| too; ``l1`` the operator-norm
-    bound of the same steps.
+    expansion's remainder) and ``err`` (the error radius of Phi_k); ``lumped``: the steps moved
+    into a coefficient of ||y||; ``tail`` beyond the steps; ``l1`` the operator-norm bound of the
+    same steps.
     """
 
     h: float
@@ -83,13 +106,33 @@ class Steps:
     H: Enclosure
     rem: Array
     err: Array
-    tail: float
+    lumped: float
+    tail: Tail
     l1: float
 
 
 def _radius(X: Enclosure, p: int) -> Enclosure:
     """X with rad + gamma(p) |mid|, rounded up: covers X.rad and the rounding of y' X.mid."""
     return Enclosure(X.mid, _inflate(X.rad + gamma(p) * np.abs(X.mid), 4))
+
+
+def _ellipsoid_tail(st: _State, C: Array, M: float, Q: Array | None, op: float) -> Tail:
+    """The tail from t on, exp(A t) = Phi + e (||e||_2 <= M eps): with ||d|| <= 1 every
+    int_0^inf exp(A tau) G d dtau lies in {w' Q^-1 w <= 1} (the reachable set of z' = A z + G d
+    from 0, closed), so int_t^inf ||H(s)' y|| ds = sup_d y' C exp(A t) w <= ||Q^1/2 exp(A' t) C' y||
+    <= sqrt(y' C Phi Q Phi' C' y) + sqrt(lambda_max(Q)) M eps ||C|| ||y||."""
+    if Q is None or not np.isfinite(Q).all():
+        return Tail(op)
+    from .l1_bound import _norm
+
+    CP = exact(C) @ exact(st.phi[0])
+    R = (CP @ exact(Q) @ CP.T).sym()
+    q_hi = float(max_eig_upper(exact(Q)))
+    err = np.sqrt(max(q_hi, 0.0)) * M * float(st.eps[0]) * _norm(C)
+    err_up = float(_inflate(np.array(err), 6))
+    if not (np.isfinite(R.rad).all() and np.isfinite(R.mid).all() and math.isfinite(err_up)):
+        return Tail(op)
+    return Tail(op, R, err_up)
 
 
 def step_enclosures(
@@ -103,10 +146,12 @@ def step_enclosures(
     *,
     steps: int,
     max_steps: int,
+    Q: Array | None = None,
 ) -> Steps | None:
     """The step enclosures of H(s) = C exp(A s) G for one A (an enclosure (1, n, n)) with a
     proven decay certificate (M, beta, P) (as :func:`qfi_opt.l1_bound.l1_lyapunov`, same
-    step h), until the tail is below TAIL_RTOL of the sum, T or ``max_steps``; None if not finite.
+    step h), until the tail (with the invariant ellipsoid Q when given, :class:`Tail`) is below
+    TAIL_STOP of the sum, T or ``max_steps``; None if not finite.
     """
     from .certify import _expm_step, _inf_norm_upper
 
@@ -119,7 +164,7 @@ def step_enclosures(
     E, hull = _expm_step(A, h)
     st = _State(np.eye(n)[None], np.zeros(1), np.zeros(1))
     got: list[dict[str, Enclosure]] = []
-    done, total, tail = 0, 0.0, math.inf
+    done, total, tail = 0, 0.0, Tail(math.inf)
     while done < max_steps:
         parts, eps_k, st = _recursion(E, hull, A, C, G, Mv, bv, h, CHUNK, st)
         terms = _step_terms(parts, eps_k, hull, A, C, G, Mv, h)
@@ -127,10 +172,11 @@ def step_enclosures(
         got.append({k: Enclosure(v.mid[0], v.rad[0]) for k, v in parts.items()})
         done += CHUNK
         total += float(_lumps(got[-1], float(h[0])).sum())
-        tail = float(_tail(st, C, G, Mv, bv, Pv)[0])
-        if not math.isfinite(tail + total) or tail <= TAIL_RTOL * total or done * h[0] >= T:
+        tail = _ellipsoid_tail(st, C, M, Q, float(_tail(st, C, G, Mv, bv, Pv)[0]))
+        end = tail.largest
+        if not math.isfinite(end + total) or end <= TAIL_STOP * total or done * h[0] >= T:
             break
-    if not math.isfinite(tail + total):
+    if not math.isfinite(tail.largest + total):
         return None
     cat = {
         k: Enclosure(*(np.concatenate([getattr(g[k], a) for g in got]) for a in ("mid", "rad")))
@@ -150,22 +196,39 @@ def _lumps(parts: dict[str, Enclosure], h: float) -> Array:
         return _inflate(np.minimum(h * nH, trap) + parts["err"].mid, 3)
 
 
-def _lump(h: float, parts: dict[str, Enclosure], tail: float) -> Steps:
+def _lump(h: float, parts: dict[str, Enclosure], tail: Tail) -> Steps:
     """Steps sorted by operator-norm contribution; the smallest, adding up to LUMP_RTOL of the
     whole, moved into the coefficient of ||y||."""
     each = _lumps(parts, h)
-    l1 = float(_inflate(np.array(each.sum() + tail), each.size + 4))
+    l1 = float(_inflate(np.array(each.sum() + tail.op), each.size + 4))
     order = np.argsort(each)
     small = np.cumsum(each[order]) <= LUMP_RTOL * l1
     drop, keep = order[small], np.sort(order[~small])
-    rest = float(_inflate(np.array(each[drop].sum() + tail), drop.size + 4))
+    lumped = float(_inflate(np.array(each[drop].sum()), drop.size + 4))
     p = parts["start"].mid.shape[1]
     enc = {
         k: _radius(Enclosure(parts[k].mid[keep], parts[k].rad[keep]), p)
         for k in ("start", "end", "hull")
     }
     rem, err = parts["rem"].mid[keep], parts["err"].mid[keep]
-    return Steps(h, enc["start"], enc["end"], enc["hull"], rem, err, rest, l1)
+    return Steps(h, enc["start"], enc["end"], enc["hull"], rem, err, lumped, tail, l1)
+
+
+def tail_upper(tail: Tail, Y: Array, ny: Array) -> Array:
+    """The :class:`Tail` bound for each row y of Y (||y|| <= ny given), in outward rounding:
+    y' R y <= fl(y' R.mid y) + |y|' (R.rad + gamma(2p + 2) |R.mid|) |y|."""
+    out = tail.op * ny
+    if tail.R is None:
+        return _inflate(out, 2)
+    p = Y.shape[1]
+    ay = np.abs(Y)
+    quad = np.einsum("bp,bp->b", Y @ tail.R.mid, Y)
+    slack = np.einsum(
+        "bp,bp->b", ay @ _inflate(tail.R.rad + gamma(2 * p + 2) * np.abs(tail.R.mid), 4), ay
+    )
+    q_up = _inflate(np.maximum(quad, 0.0), 2) + _inflate(slack, 2 * p + 4)
+    ell = _inflate(np.sqrt(q_up), 2) + tail.err * ny
+    return _inflate(np.minimum(out, ell), 2)
 
 
 def _flat(X: Enclosure) -> tuple[Array, Array]:
@@ -203,7 +266,7 @@ def upper(st: Steps, Y: Array) -> Array:
         trap = 0.5 * st.h * (_row_norms(S, q, y, ay) + _row_norms(E, q, y, ay)) + st.rem * n_y
         hull = st.h * _row_norms(H, q, y, ay)
         terms = _inflate(np.minimum(_inflate(trap, 3), hull) + st.err * n_y, 3)
-        total = terms.sum(axis=1) + st.tail * n_y[:, 0]
+        total = terms.sum(axis=1) + st.lumped * n_y[:, 0] + tail_upper(st.tail, y, n_y[:, 0])
         out[a : a + rows] = _inflate(total, K + 8)
     return np.where(np.isfinite(out), out, math.inf)
 
@@ -375,13 +438,21 @@ def direction_sup(st: Steps, *, tol: float = TOL, max_splits: int = MAX_SPLITS) 
 
 
 def l1_direction_gains(
-    A: Enclosure, G: Array, C: Array, decay: DecayBounds, *, tol: float = TOL
+    A: Enclosure,
+    G: Array,
+    C: Array,
+    decay: DecayBounds,
+    *,
+    tol: float = TOL,
+    Q: Array | None = None,
 ) -> Array:
     """Proven upper bounds on sup_{||c|| = 1} int_0^inf ||G' exp(A' s) C' c|| ds for each A of
     the stack (the reachable worst case of ||C z|| for z' = A z + G d, ||d|| <= 1): never above
     the operator-norm L1 bound of the same steps. The decay certificate is re-proven from its P
     (:func:`qfi_opt.certify.verify_decay`) as in :func:`qfi_opt.certify.l1_gains`; inf where
-    that fails, where C has more than MAX_DIM rows, or where the steps are not finite."""
+    that fails, where C has more than MAX_DIM rows, or where the steps are not finite. ``Q``:
+    proven invariant ellipsoids of z' = A z + G d, ||d|| <= 1 (stack; non-finite where none),
+    for the tail (:func:`_ellipsoid_tail`)."""
     from .certify import L1_MAX_STEPS, L1_STEPS, verify_decay
 
     out = np.full(A.mid.shape[0], math.inf)
@@ -402,6 +473,7 @@ def l1_direction_gains(
             float(T_all[i]),
             steps=L1_STEPS,
             max_steps=L1_MAX_STEPS,
+            Q=None if Q is None else Q[i],
         )
         if st is not None:
             out[i] = min(direction_sup(st, tol=tol).upper, st.l1)

@@ -93,7 +93,35 @@ def test_tail_is_needed():
     U = db.upper(st, Y)
     assert (U >= f).all()
     ny = np.linalg.norm(Y, axis=1)
-    assert (U - st.tail * ny < f).all()
+    assert (U - db.tail_upper(st.tail, Y, ny) < f).all()
+
+
+def test_ellipsoid_tail_is_sound_and_used():
+    """x' = -x + b e, e' = -2 e - d (a cascade like (15), z = [x; e], G = [0; -1]): the impulse
+    response of x is -b (e^-s - e^-2s), so f(c) = b |c| / 2. Stopped after CHUNK steps, the tail
+    by the proven invariant ellipsoid is below the operator-norm one (whose M / |beta| grows
+    with the coupling b), and U stays above f."""
+    b = 10.0
+    Acl = np.array([[-1.0, b], [0.0, -2.0]])
+    G, C = np.array([[0.0], [-1.0]]), np.array([[1.0, 0.0]])
+    Ae = Enclosure(Acl[None], np.zeros((1, 2, 2)))
+    ell = cm.ellipsoid_bounds(Ae, 1)
+    assert np.isfinite(ell.gain[0]) and ell.gain[0] >= b / 2  # it bounds the worst case too
+    dec = cm.verify_decay(Ae, cm.decay_bounds(Ae).P)
+    T = float(np.log(1e4 * dec.M[0]) / abs(dec.beta[0]))
+    args = (Ae, C, G, float(dec.M[0]), float(dec.beta[0]), dec.P[0], T)
+    kw = {"steps": cm.L1_STEPS, "max_steps": db.CHUNK}
+    plain = db.step_enclosures(*args, **kw)
+    with_q = db.step_enclosures(*args, **kw, Q=ell.Q[0])
+    assert plain is not None and with_q is not None
+    one = np.ones((1, 1))
+    t = db.CHUNK * with_q.h
+    true_tail = b * (math.exp(-t) - math.exp(-2.0 * t) / 2.0)  # int_t^inf b (e^-s - e^-2s) ds
+    assert true_tail <= with_q.tail.largest < 0.8 * plain.tail.largest
+    for st in (plain, with_q):
+        assert db.upper(st, one)[0] >= b / 2
+    assert db.upper(with_q, one)[0] < db.upper(plain, one)[0]
+    assert db.upper(with_q, one)[0] - with_q.tail.largest < b / 2  # the tail is needed
 
 
 # --- a rotating response: h(s) = e^{-sigma s} (cos w s, -sin w s), f by quadrature -------------
