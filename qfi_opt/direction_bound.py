@@ -19,6 +19,10 @@ sup_c f(c) by up to sqrt(rank) when the response rotates. Here:
 3. Branch and bound: the box of largest bound is split along its widest side until that bound
    is within ``tol`` of the best value of f found (box centres, then an ascent), or a budget of
    splits is spent. The maximum bound over the boxes left is sound at any stop.
+
+The tail beyond the steps is tau ||y|| (the L1 bound's, in the norm of P) or, given a proven
+invariant ellipsoid Q of z' = A z + G d, direction-wise: sqrt(y' C Phi Q Phi' C' y) plus the
+error of Phi (:func:`_ellipsoid_tail`). The float estimate of f leaves the tail out.
 """
 
 from __future__ import annotations
