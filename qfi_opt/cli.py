@@ -402,6 +402,8 @@ def _certificate_text(c: Certificate, sign: str = "paper") -> list[str]:
     lines.append(
         f"error      ||w_hat - w|| -> <= {c.error_bound:.6g}   (Theorem 1: alpha M / |beta|)"
     )
+    if c.error_bound_l1 is not None:
+        lines.append(f"error      ||w_hat - w|| -> <= {c.error_bound_l1:.6g}   (L1, Theorem 2 (b))")
     for k, v in c.state_bounds.items():
         lines.append(f"state      ||x|| -> <= {v:.6g}   ({k})")
     lines.append(f"verified   {'yes' if c.verified else 'NO'}")
@@ -429,8 +431,10 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     _check_lmi_size(plant)
     d = _design(args, plant)
     if args.dt_controller is not None:
+        if args.tight:
+            raise QfiError("--tight is for the continuous-time law; drop it with --dt-controller")
         return _certify_sampled(args, d)
-    c = certify(d, alpha=args.alpha, w_max=args.w_max)
+    c = certify(d, alpha=args.alpha, w_max=args.w_max, tight=args.tight)
     if args.json:
         print(json.dumps(jsonable(_signed(c.summary(), args.sign)), indent=1))
     else:
@@ -1025,6 +1029,11 @@ def _add_certify_parser_args(p: argparse.ArgumentParser) -> None:
         type=float,
         metavar="DT",
         help="certify the sampled controller (period DT [s], zero-order hold) instead",
+    )
+    p.add_argument(
+        "--tight",
+        action="store_true",
+        help="add the rigorous L1 bounds (operator norm and direction-wise; seconds per plant)",
     )
 
 

@@ -104,6 +104,30 @@ def test_certify_json(capsys):
     assert [a["holds"] for a in data["assumptions"]] == [True, True]
 
 
+def test_certify_tight_adds_the_l1_bounds(capsys):
+    """--tight: the L1 bounds of Theorem 2 (b). For the scalar example (paper sec. 5.1) the
+    impulse responses are non-negative, so the L1 norms are the DC gains: 1 / 0.25 = 4 for the
+    error and 4 / sqrt(17) for the state (the cascade's value, reached); sound and within 0.1 %."""
+    argv = ["certify", "scalar_input", "--alpha", "1", "--json"]
+    plain = strict_json(run_ok(capsys, *argv))
+    data = strict_json(run_ok(capsys, *argv, "--tight"))
+    assert plain["error_bound_l1"] is None and "l1" not in plain["state_bounds"]
+    assert 4.0 <= data["error_bound_l1"] <= 4.0 * 1.001
+    exact = 4.0 / math.sqrt(17.0)
+    for key in ("l1", "l1_direction"):
+        assert exact <= data["state_bounds"][key] <= exact * 1.001, key
+    assert data["verified"] is True
+    text = run_ok(capsys, "certify", "scalar_input", "--alpha", "1", "--tight")
+    assert "(L1, Theorem 2 (b))" in text and "(l1_direction)" in text
+
+
+def test_certify_tight_refuses_a_sampled_controller(capsys):
+    err = run_bad(
+        capsys, "certify", "scalar_input", "--alpha", "1", "--tight", "--dt-controller", "0.1"
+    )
+    assert "--tight" in err and "--dt-controller" in err
+
+
 def test_certify_text(capsys):
     out = run_ok(capsys, "certify", "scalar_input", "--alpha", "2")
     assert "verified   yes" in out
