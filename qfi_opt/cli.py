@@ -174,8 +174,8 @@ def _parse_splits(items: Sequence[str]) -> dict[str, int]:
 
 
 def _robust_options(args: argparse.Namespace) -> dict[str, Any]:
-    """``uncertain``, ``w_max`` and ``splits`` of ``schedule(...)`` / ``report(...)`` (only those
-    given, so that a run without --uncertain is the run of today)."""
+    """``uncertain``, ``w_max``, ``splits`` and ``refine`` of ``schedule(...)`` / ``report(...)``
+    (only those given, so that a run without --uncertain is the run of today)."""
     out: dict[str, Any] = {}
     if args.uncertain:
         out["uncertain"] = _parse_uncertain(args.uncertain)
@@ -183,6 +183,8 @@ def _robust_options(args: argparse.Namespace) -> dict[str, Any]:
         out["w_max"] = args.w_max
     if args.splits:
         out["splits"] = _parse_splits(args.splits)
+    if args.refine is not None:
+        out["refine"] = args.refine
     return out
 
 
@@ -209,6 +211,13 @@ def _add_robust_args(p: argparse.ArgumentParser) -> None:
         metavar="NAME=K",
         help="cut an uncertain range into K parts up front (per-box results; repeatable)",
     )
+    g.add_argument(
+        "--refine",
+        type=int,
+        metavar="N",
+        help="bisections a proven piece may still take (within --depth) to tighten its state and "
+        "error bounds (default 8; 0: the bounds of the first proof)",
+    )
 
 
 def _add_bulk_args(p: argparse.ArgumentParser) -> None:
@@ -219,7 +228,14 @@ def _add_bulk_args(p: argparse.ArgumentParser) -> None:
         help="run the bulk work on a Dask cluster: a scheduler's address (tcp://HOST:8786) or "
         "local:N (a LocalCluster of N worker processes, closed at the end)",
     )
-    g.add_argument("--chunk", type=int, metavar="N", help="cells (speeds for simulations) per task")
+    g.add_argument(
+        "--chunk",
+        type=int,
+        metavar="N",
+        help="work per task: uncertain cells with --uncertain, else grid speeds (each run of N "
+        "speeds its own joint problem: results change in their last bits); speeds for "
+        "simulations",
+    )
     g.add_argument(
         "--stream",
         metavar="FILE.parquet",
@@ -386,6 +402,8 @@ def _certificate_text(c: Certificate, sign: str = "paper") -> list[str]:
     lines.append(
         f"error      ||w_hat - w|| -> <= {c.error_bound:.6g}   (Theorem 1: alpha M / |beta|)"
     )
+    if c.error_bound_l1 is not None:
+        lines.append(f"error      ||w_hat - w|| -> <= {c.error_bound_l1:.6g}   (L1, Theorem 2 (b))")
     for k, v in c.state_bounds.items():
         lines.append(f"state      ||x|| -> <= {v:.6g}   ({k})")
     lines.append(f"verified   {'yes' if c.verified else 'NO'}")
@@ -413,8 +431,10 @@ def _cmd_certify(args: argparse.Namespace) -> int:
     _check_lmi_size(plant)
     d = _design(args, plant)
     if args.dt_controller is not None:
+        if args.tight:
+            raise QfiError("--tight is for the continuous-time law; drop it with --dt-controller")
         return _certify_sampled(args, d)
-    c = certify(d, alpha=args.alpha, w_max=args.w_max)
+    c = certify(d, alpha=args.alpha, w_max=args.w_max, tight=args.tight)
     if args.json:
         print(json.dumps(jsonable(_signed(c.summary(), args.sign)), indent=1))
     else:
@@ -1009,6 +1029,11 @@ def _add_certify_parser_args(p: argparse.ArgumentParser) -> None:
         type=float,
         metavar="DT",
         help="certify the sampled controller (period DT [s], zero-order hold) instead",
+    )
+    p.add_argument(
+        "--tight",
+        action="store_true",
+        help="add the rigorous L1 bounds (operator norm and direction-wise; seconds per plant)",
     )
 
 
