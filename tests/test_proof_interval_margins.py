@@ -1,0 +1,74 @@
+"""The rounding margins of BoxFunction's second-order slopes, checked where they decide the result.
+
+BoxEnclosure.jacobian is a proof object (qfi_opt.robust.cells builds the affine family
+F(q) = F(c) + sum_j J_j (q_j - c_j) from it), so every true mean-value slope
+J_j = int_0^1 df/dq_j(c + t (q - c)) dt must lie in it. For f = (q_0 + ... + q_{n-1})^2 / 2,
+J_j = (s(q) + s(c)) / 2 with s the sum (the Hessian is the all-ones matrix, so the second-order
+enclosure df/dq_j(c) +- sum_k |H_jk| r_k / 2 is tight at the box's corners). On boxes centred at
+0 the slope at the centre is exactly 0 (no rounding of its own to cover a shortfall), the radius
+and the Hessian are exact, so the slope's end is decided by the factor (1 + (nv + 4) 2u) on
+sum_k |H_jk| r_k and by one outward rounding: with nv = 15 varying coordinates (the robust
+closed loop's count for the 4WS car) a factor below 1 puts the corner's slope outside. Each
+check is in exact rational arithmetic.
+"""
+
+from __future__ import annotations
+
+from fractions import Fraction as F
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from qfi_opt.interval import BoxFunction
+
+
+def _sum_squared(n: int, second: tuple[int, ...]) -> BoxFunction:
+    q = ca.SX.sym("q", n)
+    s = ca.sum1(q)
+    return BoxFunction(ca.Function("f", [q], [0.5 * s * s]), second=second)
+
+
+def _exact_slopes(lo: np.ndarray, hi: np.ndarray, c: np.ndarray) -> tuple[F, F]:
+    """The true mean-value slopes (every j) at the corners lo and hi: (s(q) + s(c)) / 2."""
+    sc = sum(F(v) for v in c)
+    return (sum(F(v) for v in lo) + sc) / 2, (sum(F(v) for v in hi) + sc) / 2
+
+
+@pytest.mark.parametrize("n", [1, 3, 8, 15])
+@pytest.mark.parametrize("half", [1.0, 0.3, 2.0**-20 * 3.0, 1e5])
+def test_second_order_slopes_contain_the_exact_corner_slopes(n, half):
+    bf = _sum_squared(n, second=tuple(range(n)))
+    lo, hi = np.full((1, n), -half), np.full((1, n), half)
+    enc = bf.enclose(lo, hi)
+    assert enc.mean_value.all()
+    c = np.minimum(np.maximum(0.5 * (lo + hi), lo), hi)[0]
+    j_lo, j_hi = enc.jacobian[0]
+    at_lo, at_hi = _exact_slopes(lo[0], hi[0], c)
+    for j in range(n):
+        assert F(j_lo[0, 0, j]) <= at_lo, (n, half, j)
+        assert at_hi <= F(j_hi[0, 0, j]), (n, half, j)
+        # and the enclosure is second-order tight: within a few ulps of the exact ends
+        assert float(j_hi[0, 0, j]) <= float(at_hi) * (1 + 1e-13)
+    # the output holds at the corner where it is tight: f(hi) = (n half)^2 / 2
+    top = sum(F(v) for v in hi[0]) ** 2 / 2
+    assert top <= F(enc.outputs[0][1][0, 0])
+
+
+@pytest.mark.parametrize("n", [3, 15])
+def test_second_order_slopes_hold_on_shifted_and_uneven_boxes(n):
+    # off-centre boxes (the centre's slope is rounded) and unequal radii, some coordinates
+    # enclosed to second order and some not: every corner slope still inside, exactly
+    bf = _sum_squared(n, second=tuple(range(0, n, 2)))
+    rng = np.random.default_rng(5)
+    mid = rng.uniform(-2.0, 2.0, size=(6, n))
+    rad = rng.uniform(1e-6, 0.5, size=(6, n))
+    lo, hi = mid - rad, mid + rad
+    enc = bf.enclose(lo, hi)
+    assert enc.mean_value.all()
+    c = np.minimum(np.maximum(0.5 * (lo + hi), lo), hi)
+    j_lo, j_hi = enc.jacobian[0]
+    for k in range(lo.shape[0]):
+        at_lo, at_hi = _exact_slopes(lo[k], hi[k], c[k])
+        for j in range(n):
+            assert F(j_lo[k, 0, j]) <= at_lo <= at_hi <= F(j_hi[k, 0, j]), (k, j)
