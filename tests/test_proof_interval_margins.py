@@ -72,3 +72,26 @@ def test_second_order_slopes_hold_on_shifted_and_uneven_boxes(n):
         at_lo, at_hi = _exact_slopes(lo[k], hi[k], c[k])
         for j in range(n):
             assert F(j_lo[k, 0, j]) <= at_lo <= at_hi <= F(j_hi[k, 0, j]), (k, j)
+
+
+@pytest.mark.parametrize("nv", [1, 2, 3, 15])
+@pytest.mark.parametrize("R", [1.0, 0.75, 1.0 + 2.0**-40, 3.0e-7, 7.0e9])
+def test_the_near_end_of_a_second_order_slope_is_exact_to_its_margin(nv, R):
+    # f = q0^2 + q1 + ... : CasADi's slope df/dq0 = 2 q0 (a doubling, exact) and the Hessian
+    # entry 2 are exact, so at the centre c0 = R / 2 of [-R / 2, 3 R / 2] the slope's lower end
+    # 2 c0 - rho = R - rho is decided by rho's rounding factor alone (no rounding of the centre's
+    # slope to cover a shortfall): the exact mean-value slope at q0 = lo is lo + c0 = 0
+    q = ca.SX.sym("q", nv)
+    bf = BoxFunction(
+        ca.Function("f", [q], [q[0] ** 2 + sum(q[j] for j in range(1, nv))]), second=(0,)
+    )
+    lo = np.array([[-R / 2] + [-1.0] * (nv - 1)])
+    hi = np.array([[3 * R / 2] + [1.0] * (nv - 1)])
+    enc = bf.enclose(lo, hi)
+    assert enc.mean_value.all()
+    c0 = np.minimum(np.maximum(0.5 * (lo + hi), lo), hi)[0, 0]
+    assert F(c0) == F(R) / 2
+    j_lo, j_hi = enc.jacobian[0][0][0, 0, 0], enc.jacobian[0][1][0, 0, 0]
+    assert F(j_lo) <= F(lo[0, 0]) + F(c0) == 0 < F(hi[0, 0]) + F(c0) <= F(j_hi)
+    # second-order tight (the first-order slope [-R, 3 R] would not be)
+    assert -1e-13 * R <= j_lo and j_hi <= 2 * R * (1 + 1e-13)
