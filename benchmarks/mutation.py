@@ -114,6 +114,7 @@ TARGETS: dict[str, Target] = {
         (
             "tests/test_proof_interval.py",
             "tests/test_proof_interval_ops.py",
+            "tests/test_proof_interval_margins.py",
             "tests/test_robust_interval.py",
             "tests/test_audit.py",
         ),
