@@ -486,3 +486,72 @@ def test_m_covers_the_rounding_of_its_square_root_with_exact_eigenvalue_bounds(m
     assert b.verified
     assert Fraction(b.M) ** 2 >= Fraction(c)
     assert_decay_proven(-np.eye(2), b.M, b.beta, b.P)
+
+
+# --- the mismatched cascade bound and the inputs of the claim ---------------------------------
+
+
+@pytest.fixture(scope="module")
+def mismatched() -> qfi_opt.Design:
+    # Bw = [0, 1]' is not in range(B) = span [1, 1]': ||B Kw + Bw|| >= 1/sqrt(2) for every Kw
+    plant = LinearPlant(np.diag([1.0, -1.0]), [[1.0], [1.0]], [[0.0], [1.0]])
+    return design(plant, Q=np.eye(2), R=1.0, allow_mismatch=True)
+
+
+def _note_value(notes, prefix: str) -> float:
+    (note,) = [n for n in notes if n.startswith(prefix)]
+    return float(note[len(prefix) :].split(",")[0])
+
+
+def test_a_mismatched_state_bound_needs_w_max_and_covers_w_exactly(mismatched):
+    d, alpha, w = mismatched, 0.5, 2.0
+    AK, BKw, F, _ = _loop(d)
+    r = add(BKw, frac(d.plant.Bw))
+    r2 = sum(v * v for row in r for v in row)  # ||B Kw + Bw||^2 (one column), exact
+    assert r2 >= Fraction(1, 2)
+    c = certify(d, alpha=alpha)
+    assert c.verified and math.isfinite(c.error_bound)  # Theorem 1 needs no matching
+    assert c.state_bounds == {"cascade": math.inf} and c.state_bound == math.inf
+    assert c.ellipsoid_Q is None and c.ellipsoid_rate is None
+    # the note states ||B Kw + Bw|| (3 digits) and names the missing input
+    shown = _note_value(c.notes, "mismatched disturbance: ||B Kw + Bw|| = ")
+    assert abs(Fraction(shown) ** 2 / r2 - 1) < 1e-2
+    assert any(n.endswith(f"the state bound needs {cm.option('w_max')}") for n in c.notes)
+    cw = certify(d, alpha=alpha, w_max=w)
+    assert cw.w_max == w and f"state bound assumes ||w|| <= w_max = {w:g}" in cw.notes
+    # x' = (A + B K) x + B Kw e + r w: M0/|beta0| (||B Kw|| sup|e| + ||r|| w_max), exactly
+    cl = cw.closed_loop
+    assert decay_holds(AK, cl.P, cl.beta) and cond_at_most(cl.P, cl.M)
+    ratio0 = Fraction(cl.M) / abs(Fraction(cl.beta))
+    assert norm2_at_most(BKw, Fraction(cw.BKw_norm))
+    assert decay_holds(F, cw.observer.P, cw.beta) and cond_at_most(cw.observer.P, cw.M)
+    e_sup = Fraction(alpha) * Fraction(cw.M) / abs(Fraction(cw.beta))
+    rest = Fraction(cw.state_bounds["cascade"]) - ratio0 * Fraction(cw.BKw_norm) * e_sup
+    assert rest > 0 and (rest / (ratio0 * Fraction(w))) ** 2 >= r2
+    assert cw.state_bound == cw.state_bounds["cascade"]
+
+
+def test_alpha_and_w_max_are_checked_before_work():
+    d = DESIGNS["example 5.1"]
+    bad_alpha = ["fast", None, -1.0, -1e-300, math.nan, math.inf, -math.inf]
+    for alpha in bad_alpha:
+        with pytest.raises(qfi_opt.InputError) as err:
+            certify(d, alpha=alpha)
+        assert str(err.value).startswith(cm.option("alpha") + " "), (alpha, str(err.value))
+    for w_max in [-1.0, -1e-300, math.nan, math.inf]:
+        with pytest.raises(qfi_opt.InputError) as err:
+            certify(d, alpha=1.0, w_max=w_max)
+        assert str(err.value).startswith(cm.option("w_max") + " "), (w_max, str(err.value))
+    # 0 is a bound (a constant disturbance); w_max = 0 or below 1 is one too
+    c0 = certify(d, alpha=0.0, ellipsoid=False)
+    assert c0.verified and c0.error_bound == 0.0 and c0.state_bound == 0.0
+    for w_max in [0.0, 0.5]:
+        assert certify(d, alpha=1.0, w_max=w_max, ellipsoid=False).w_max == w_max
+
+
+def test_times_rounds_up_and_an_unproven_gain_stays_unproven():
+    rng = np.random.default_rng(3)
+    for a, g in rng.uniform(0.0, 10.0, size=(200, 2)) * 10.0 ** rng.integers(-5, 5, (200, 2)):
+        assert Fraction(cm._times(float(a), float(g))) >= Fraction(float(a)) * Fraction(float(g))
+    assert cm._times(0.0, math.inf) == math.inf  # not 0 * inf = nan
+    assert cm._times(2.0, math.nan) == math.inf and cm._times(0.0, 3.0) == 0.0
