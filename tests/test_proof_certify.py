@@ -555,3 +555,25 @@ def test_times_rounds_up_and_an_unproven_gain_stays_unproven():
         assert Fraction(cm._times(float(a), float(g))) >= Fraction(float(a)) * Fraction(float(g))
     assert cm._times(0.0, math.inf) == math.inf  # not 0 * inf = nan
     assert cm._times(2.0, math.nan) == math.inf and cm._times(0.0, 3.0) == 0.0
+
+
+def _margin_and_p_min_hold(F: np.ndarray, b) -> bool:
+    """p_min <= lambda_min(P) and margin <= lambda_min(2 beta P - F'P - PF) / lambda_max(P),
+    exactly (lambda_max(P) bounded above by t, t I - P checked positive definite)."""
+    Pf, Ff = frac(b.P), frac(F)
+    if not is_pd_exact(shifted(Pf, Fraction(b.p_min))):
+        return False
+    t = Fraction(float(np.linalg.eigvalsh(b.P)[-1]) * (1 + 2.0**-40))
+    if not is_pd_exact(shifted(neg(Pf), -t)):
+        return False
+    S = add(scale(Pf, 2 * Fraction(b.beta)), neg(add(matmul(transpose(Ff), Pf), matmul(Pf, Ff))))
+    return is_pd_exact(shifted(S, Fraction(b.margin) * t)) if b.margin > 0 else True
+
+
+@pytest.mark.parametrize("name", ["scaled", "jordan", "4ws"])
+def test_the_margin_and_p_min_of_a_certificate_hold_exactly(good, name):
+    # in balanced coordinates (scaled) they are mapped back by kappa^2 and max(d)^2: each
+    # reported figure is a true lower bound for the P reported
+    b = good[name]
+    assert b.verified and b.margin > 0 and b.p_min > 0
+    assert _margin_and_p_min_hold(MATRICES[name], b), (name, b.margin, b.p_min)
