@@ -329,8 +329,12 @@ def test_every_certified_figure_is_exact(name):
     r = add(BKw, frac(d.plant.Bw))
     if c.residual_gain > 0:
         assert norm2_at_most(r, Fraction(c.residual_gain) / ratio0)
+        assert any("B Kw + Bw" in note for note in c.notes)
     else:
         assert all(v == 0 for row in r for v in row)
+    if all(v == 0 for row in r for v in row):  # exactly matched: no residual, no caveat
+        assert c.residual_gain == 0 and not any("B Kw + Bw" in note for note in c.notes)
+    assert set(c.state_bounds) == {"cascade", "l1", "l1_direction", "ellipsoid"}
     # the invariant ellipsoid: the LMI exactly, and alpha sqrt(lambda_max(Q_xx)) <= the bound
     # (for "4ws scaled" Q = D Q_b D, proven in balanced coordinates: regression, it was refused)
     assert math.isfinite(c.state_bounds["ellipsoid"]), name
@@ -529,6 +533,8 @@ def test_a_mismatched_state_bound_needs_w_max_and_covers_w_exactly(mismatched):
     rest = Fraction(cw.state_bounds["cascade"]) - ratio0 * Fraction(cw.BKw_norm) * e_sup
     assert rest > 0 and (rest / (ratio0 * Fraction(w))) ** 2 >= r2
     assert cw.state_bound == cw.state_bounds["cascade"]
+    # the matching residual is the mismatch itself here, counted once
+    assert not any("the state bounds include" in n for n in cw.notes)
 
 
 def test_alpha_and_w_max_are_checked_before_work():
@@ -542,6 +548,11 @@ def test_alpha_and_w_max_are_checked_before_work():
         with pytest.raises(qfi_opt.InputError) as err:
             certify(d, alpha=1.0, w_max=w_max)
         assert str(err.value).startswith(cm.option("w_max") + " "), (w_max, str(err.value))
+    # the keyword check comes first; the function's own check refuses a non-number too
+    for alpha in ["fast", None, [1.0]]:
+        with pytest.raises(qfi_opt.InputError) as err:
+            cm._checked_alpha(alpha, None)
+        assert str(err.value).startswith(cm.option("alpha") + " must be a number")
     # 0 is a bound (a constant disturbance); w_max = 0 or below 1 is one too
     c0 = certify(d, alpha=0.0, ellipsoid=False)
     assert c0.verified and c0.error_bound == 0.0 and c0.state_bound == 0.0
