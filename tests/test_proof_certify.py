@@ -588,3 +588,26 @@ def test_the_margin_and_p_min_of_a_certificate_hold_exactly(good, name):
     b = good[name]
     assert b.verified and b.margin > 0 and b.p_min > 0
     assert _margin_and_p_min_hold(MATRICES[name], b), (name, b.margin, b.p_min)
+
+
+def test_a_similarity_is_used_only_where_it_is_exact_per_instance():
+    # D^-1 F D with D = diag(1, 2^-40): instance 0 scales exactly; in 1 the radius underflows
+    # (a 5e-324 radius times 2^-40 is 0: the enclosure would lose it) while the midpoint scales
+    # exactly; in 2 the midpoint overflows. Only instance 0 may be scaled, and it contains
+    # D^-1 X D for every X in F (exactly); the others come back unchanged.
+    mid = np.array([[[-1.0, 3.0], [0.5, -2.0]]] * 3)
+    rad = np.full((3, 2, 2), 1e-3)
+    rad[1, 0, 1] = 5e-324
+    mid[2, 1, 0] = 1e300
+    d = np.array([[1.0, 2.0**-40]] * 3)
+    out, ok = cm._similar(Enclosure(mid, rad), d)
+    assert ok.tolist() == [True, False, False]
+    for k in (1, 2):
+        assert np.array_equal(out.mid[k], mid[k]) and np.array_equal(out.rad[k], rad[k])
+    r = [[Fraction(d[0, j]) / Fraction(d[0, i]) for j in range(2)] for i in range(2)]
+    for i in range(2):
+        for j in range(2):
+            lo = (Fraction(mid[0, i, j]) - Fraction(rad[0, i, j])) * r[i][j]
+            hi = (Fraction(mid[0, i, j]) + Fraction(rad[0, i, j])) * r[i][j]
+            m, h = Fraction(out.mid[0, i, j]), Fraction(out.rad[0, i, j])
+            assert m - h <= lo and hi <= m + h
