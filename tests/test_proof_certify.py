@@ -611,3 +611,24 @@ def test_a_similarity_is_used_only_where_it_is_exact_per_instance():
             hi = (Fraction(mid[0, i, j]) + Fraction(rad[0, i, j])) * r[i][j]
             m, h = Fraction(out.mid[0, i, j]), Fraction(out.rad[0, i, j])
             assert m - h <= lo and hi <= m + h
+
+
+def test_no_ellipsoid_bound_where_no_member_can_have_one_even_after_balancing():
+    # the 4WS loop in the units diag(1e-6, 1e6), proven only in balanced coordinates; the same
+    # loop as an enclosure whose -L Bw entry ranges over [-3 |l|, |l|] holds unstable members,
+    # for which no invariant ellipsoid exists: retried in balanced coordinates too, and refused
+    d = DESIGNS["4ws scaled"]
+    n, nw = d.plant.n, d.plant.nw
+    _, _, _, Acl = _loop(d)
+    mid = np.array([[[float(v) for v in row] for row in Acl]] * 2)
+    assert (cm._balancing(mid[:1, :n, :n]) != 1.0).any()
+    assert not np.isfinite(cm._ellipsoid_bounds(exact(mid), n, "full", None).gain).any()
+    rad = np.zeros_like(mid)
+    for j in range(n, n + nw):
+        rad[0, j, j] = 2.0 * abs(mid[0, j, j])
+    ell = cm.ellipsoid_bounds(Enclosure(mid, rad), n)
+    assert ell.gain[0] == math.inf and math.isnan(ell.rate[0])
+    assert math.isfinite(ell.gain[1])
+    assert ellipsoid_lmi_holds(Acl, n, ell.Q[1], float(ell.rate[1]))
+    g = Fraction(float(ell.gain[1]))
+    assert is_pd_exact(shifted(neg(frac(ell.Q[1][:n, :n])), -(g * g)))
