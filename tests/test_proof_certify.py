@@ -632,3 +632,31 @@ def test_no_ellipsoid_bound_where_no_member_can_have_one_even_after_balancing():
     assert ellipsoid_lmi_holds(Acl, n, ell.Q[1], float(ell.rate[1]))
     g = Fraction(float(ell.gain[1]))
     assert is_pd_exact(shifted(neg(frac(ell.Q[1][:n, :n])), -(g * g)))
+
+
+def _tight_max_eig_upper(S: np.ndarray) -> np.ndarray:
+    """The smallest float t >= the float estimate with t I - S positive definite, exactly: an
+    upper bound of lambda_max within an ulp or two (max_eig_upper's own is looser)."""
+    out = []
+    for X in np.asarray(S):
+        t = float(np.linalg.eigvalsh(X)[-1])
+        while not is_pd_exact(shifted(neg(frac(X)), -Fraction(t))):
+            t = math.nextafter(t, math.inf)
+        out.append(t)
+    return np.array(out)
+
+
+def test_the_ellipsoid_bound_covers_the_rounding_of_its_square_root(monkeypatch):
+    # g = sqrt(lambda_max(Q_xx)) rounded up (_UP), shown with a tight lambda_max bound, in the
+    # original coordinates (example 5.1) and in balanced ones (the 4WS in diag(1e-6, 1e6) units)
+    monkeypatch.setattr(cm, "max_eig_upper", _tight_max_eig_upper)
+    for name in ("example 5.1", "4ws scaled"):
+        d = DESIGNS[name]
+        n = d.plant.n
+        _, _, _, Acl = _loop(d)
+        mid = np.array([[[float(v) for v in row] for row in Acl]])
+        ell = cm.ellipsoid_bounds(exact(mid), n)
+        assert math.isfinite(ell.gain[0]), name
+        g = Fraction(float(ell.gain[0]))
+        assert is_pd_exact(shifted(neg(frac(ell.Q[0][:n, :n])), -(g * g))), name
+        assert ellipsoid_lmi_holds(Acl, n, ell.Q[0], float(ell.rate[0])), name
