@@ -660,3 +660,19 @@ def test_the_ellipsoid_bound_covers_the_rounding_of_its_square_root(monkeypatch)
         g = Fraction(float(ell.gain[0]))
         assert is_pd_exact(shifted(neg(frac(ell.Q[0][:n, :n])), -(g * g))), name
         assert ellipsoid_lmi_holds(Acl, n, ell.Q[0], float(ell.rate[0])), name
+
+
+def test_ellipsoid_bounds_without_a_search_or_a_hurwitz_instance_claim_nothing():
+    stable = DESIGNS["example 5.1"]
+    n = stable.plant.n
+    mid = np.array([[[float(v) for v in row] for row in _loop(stable)[3]]])
+    assert math.isfinite(cm.ellipsoid_bounds(exact(mid), n).gain[0])
+    none = cm.ellipsoid_bounds(exact(mid), n, search="none")
+    assert none.gain.tolist() == [math.inf] and np.isnan(none.rate).all()
+    unstable = mid.copy()
+    unstable[0, 0, 0] = abs(unstable[0, 0, 0]) + 1.0  # a positive eigenvalue (triangular blocks)
+    assert np.linalg.eigvals(unstable[0]).real.max() > 0
+    for search in ("full", "coarse"):
+        out = cm.ellipsoid_bounds(exact(unstable), n, search=search)
+        assert out.gain.tolist() == [math.inf] and np.isnan(out.rate).all()
+        assert out.Q.shape == mid.shape
