@@ -78,7 +78,7 @@ def test_gain_enclosure_contains_the_exact_gain_and_slope():
     v0 = rng.uniform(1.0, 50.0, size=N)
     v1 = v0 + rng.uniform(0.1, 10.0, size=N)
     a, b = v0 + (v1 - v0) * rng.uniform(0, 0.5, size=N), v0 + (v1 - v0) * rng.uniform(0.5, 1, N)
-    Gc, dG, r = enc_module._gain_enclosure(G0, G1, a, b, v0, v1)
+    Gc, dG, _ = enc_module._gain_enclosure(G0, G1, a, b, v0, v1)
     c = 0.5 * (a + b)
     for k in range(N):
         h = Fraction(v1[k]) - Fraction(v0[k])
