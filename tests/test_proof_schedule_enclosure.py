@@ -197,7 +197,7 @@ def test_observer_rows_grow_steeply_within_narrow_pieces():
 
 _JUMP_MODEL = textwrap.dedent(
     '''
-    """Two states, B(v) = [0; 1 + 2 (v > 0.5)] (a jump at v = 0.5), Bw = [0.3; 1]."""
+    """Two states, B(v) = [0; 1 + 2 (v > 0.5)] (a jump at v = 0.5), Bw(v) = [v (1 - v); 1]."""
 
     from __future__ import annotations
 
@@ -222,7 +222,7 @@ _JUMP_MODEL = textwrap.dedent(
 
     def f(x: Any, u: Any, w: Any, p: Parameters) -> Any:
         b = 1.0 + 2.0 * (p.v > 0.5)
-        return ca.vertcat(x[1] + 0.3 * w[0], -x[0] - x[1] + b * u[0] + w[0])
+        return ca.vertcat(x[1] + p.v * (1.0 - p.v) * w[0], -x[0] - x[1] + b * u[0] + w[0])
     '''
 )
 
@@ -247,14 +247,30 @@ def test_a_jump_inside_a_piece_is_enclosed_on_both_sides(jump_model):
     hi = np.array([1.0, 0.52, 0.5 + 1e-9, 0.6, 0.2])
     p = _enclose(pi, sched, seg, lo, hi)
     A = [[Fraction(0), Fraction(1)], [Fraction(-1), Fraction(-1)]]
-    Bw = [[Fraction(0.3)], [Fraction(1)]]
     for k in range(seg.size):
         vs = [*_ends(lo[k], hi[k])]
         if lo[k] < 0.5 < hi[k]:
             vs += [0.5, float(np.nextafter(0.5, 1.0))]
         for v in vs:
             B = [[Fraction(0)], [Fraction(3 if v > 0.5 else 1)]]
+            Bw = [[Fraction(v) * (1 - Fraction(v))], [Fraction(1)]]
             AK = add(A, matmul(B, frac(_deployed(K, grid, v))))
             assert _contains(p.AK, k, AK), ("A + B K", lo[k], hi[k], v)
             assert _contains(p.F, k, neg(matmul(frac(_deployed(L, grid, v)), Bw)))
             assert _contains(p.Bw, k, Bw)
+
+
+def test_the_mean_value_form_is_kept_away_from_the_jump(jump_model):
+    # a piece that holds no jump keeps the mean-value form (no needless loss to the natural
+    # extension): on [0.30, 0.31] v (1 - v) has slope in [0.38, 0.40], so the mean-value
+    # radius is 0.40 * 0.005 = 0.002, the natural extension's [0.30 * 0.69, 0.31 * 0.70] ~0.005
+    pi = _PlantIntervals.build(jump_model, "v")
+    grid = np.array([0.0, 0.45, 1.0])
+    K = np.array([[[-2.0, -3.0]], [[-1.0, -4.0]], [[-5.0, -0.5]]])
+    L = np.array([[[0.5, 1.0]], [[1.0, 2.0]], [[0.2, 3.0]]])
+    sched = SimpleNamespace(grid=grid, K=K, L=L)
+    lo, hi = np.array([0.30, 0.7]), np.array([0.31, 0.71])
+    p = _enclose(pi, sched, np.array([0, 1]), lo, hi)
+    for k in range(2):
+        slope = max(abs(1 - 2 * lo[k]), abs(1 - 2 * hi[k]))
+        assert p.Bw.rad[k, 0, 0] <= 1.01 * slope * 0.5 * (hi[k] - lo[k]), k
