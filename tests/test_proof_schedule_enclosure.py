@@ -89,6 +89,8 @@ def test_gain_enclosure_contains_the_exact_gain_and_slope():
             assert _covers(Gc.mid[k, i, j], Gc.rad[k, i, j], g0 + s * (g1 - g0)), (k, i, j)
             assert _covers(Gc.mid[k, i, j], Gc.rad[k, i, j], Fraction(deployed[i, j]))
             assert _covers(dG.mid[k, i, j], dG.rad[k, i, j], (g1 - g0) / h), (k, i, j)
+    # and no needless width: the slope's radius is its rounding, 0 where the gain is constant
+    assert np.all(dG.rad <= 2.0**-48 * np.abs(dG.mid) + 1e-290)
 
 
 # --- _closed_loop_enclosure --------------------------------------------------------------------
@@ -135,6 +137,7 @@ def test_closed_loop_enclosure_contains_every_block_exactly():
                     MATCH_RTOL
                 )
                 assert room >= 0 and room * room >= corner, (k, i)
+                assert room * room <= (1 + Fraction(1, 1000)) * corner + 1  # no needless width
             # L'(v) dv/dt with |dv/dt| <= rate, L' in dL
             for j in range(n):
                 reach = Fraction(rate) * (
@@ -142,6 +145,7 @@ def test_closed_loop_enclosure_contains_every_block_exactly():
                 )
                 assert E.mid[k, n, j] == 0.0
                 assert Fraction(E.rad[k, n, j]) >= reach, (rate, k, j)
+                assert Fraction(E.rad[k, n, j]) <= (1 + Fraction(1, 1000)) * reach
 
 
 # --- _enclose over pieces of the 4WS vehicle -------------------------------------------------------
