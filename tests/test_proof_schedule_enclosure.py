@@ -278,3 +278,27 @@ def test_the_mean_value_form_is_kept_away_from_the_jump(jump_model):
     for k in range(2):
         slope = max(abs(1 - 2 * lo[k]), abs(1 - 2 * hi[k]))
         assert p.Bw.rad[k, 0, 0] <= 1.01 * slope * 0.5 * (hi[k] - lo[k]), k
+
+
+def test_widen_in_the_worst_case_of_its_roundings():
+    # (c.rad + (|s.mid| + s.rad) r) (1 + 4u) takes four roundings to nearest; inputs where the
+    # first three each lose nearly their most (the last loses 0.4 ulp): the factor must cover
+    # them (1 + 2u does not)
+    u = Fraction(1, 2**53)
+    a, b = 1.0 + 2.0**-52 * 12345, 2.0**-53 * (1 - 2.0**-10)  # a + b rounds down by ~u
+    t = float.fromhex("0x1.333b29b760ffap+0")  # (a + b) r rounds down by ~0.83u
+    S = a + b
+    P = S * t
+    cr = float(np.spacing(P)) * 0.5 * (1 - 2.0**-10)  # cr + P rounds down by ~0.83u
+    losses = [
+        (Fraction(a) + Fraction(b) - Fraction(S)) / Fraction(S),
+        (Fraction(S) * Fraction(t) - Fraction(P)) / Fraction(P),
+        Fraction(cr) / Fraction(P),
+    ]
+    assert all(x > u * Fraction(8, 10) for x in losses) and cr + P == P
+    one = np.ones((1, 1, 1))
+    out = enc_module._widen(
+        Enclosure(0 * one, cr * one), Enclosure(a * one, b * one), np.array([t])
+    )
+    reach = Fraction(cr) + (Fraction(a) + Fraction(b)) * Fraction(t)
+    assert Fraction(out.rad[0, 0, 0]) >= reach
