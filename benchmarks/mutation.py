@@ -131,7 +131,11 @@ TARGETS: dict[str, Target] = {
             "qfi_opt/schedule/time_varying.py",
             "qfi_opt/schedule/core.py",
         ),
-        ("tests/test_proof_schedule.py", "tests/test_audit.py"),
+        (
+            "tests/test_proof_schedule.py",
+            "tests/test_proof_schedule_enclosure.py",
+            "tests/test_audit.py",
+        ),
         mutants=(
             "qfi_opt.schedule.enclosure.*",
             "qfi_opt.schedule.intervals.*",
