@@ -516,9 +516,8 @@ def report(
     parameters : mapping, optional
         Overrides of the model's other parameters (``--set NAME=VALUE``).
     disturbance : str or disturbance
-        The disturbance of the simulated check: a spec such as the default
-        ``"crosswind:vw=10,gust=2,t0=1"`` (built at each speed's plant) or one disturbance
-        object shared by every speed.
+        The simulated check's disturbance: a spec such as the default
+        ``"crosswind:vw=10,gust=2,t0=1"`` (built at each speed's plant), or one object for all.
     t_final, dt : float
         Simulated time and output interval [s] (t_final a whole number of steps).
     x0 : (n,) array, optional
@@ -537,11 +536,9 @@ def report(
         certificate at every grid speed and its simulation at the three response speeds on the
         model's own f (t_final a whole number of periods).
     client, chunk, stream
-        A dask.distributed.Client for the bulk work (the uncertain cells, or without them the
-        grid points' designs, and the grid's simulations: ``chunk`` cells or speeds per task)
-        and a Parquet file for the cells, as :func:`qfi_opt.schedule` takes them
-        (:mod:`qfi_opt.distributed`); the report is the same with and without a cluster for the
-        same ``chunk``.
+        A dask.distributed.Client for the bulk work (cells or grid points, and the
+        simulations), ``chunk`` cells or speeds per task and a Parquet file for the cells, as
+        :func:`qfi_opt.schedule` takes them; the same report with or without a cluster.
 
     Returns
     -------

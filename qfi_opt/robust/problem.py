@@ -24,7 +24,10 @@ Array = NDArray[np.float64]
 
 #: Bisections allowed per cell by default.
 DEPTH = 8
-#: Further bisections of a proven piece, by default, to tighten its bounds.
+#: Further bisections of a proven piece, by default, to tighten its bounds. A piece's halves keep
+#: the smaller of their own and its bounds, so more refinement tightens the bounds in practice
+#: (the tests check it never loosened one); not a theorem cell by cell, because the costliest
+#: route (the vertex ellipsoids) runs only on pieces that will not be bisected again.
 REFINE = 8
 #: Largest number of sub-boxes a box may be split into up front (the product of ``splits``).
 MAX_SPLIT_BOXES = 10**7

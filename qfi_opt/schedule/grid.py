@@ -458,71 +458,55 @@ def schedule(
     grid : (N,) array
         Strictly increasing admissible values, N >= 2.
     Q, R : arrays, optional
-        LQR weights; default the model's.
+        LQR weights (default the model's).
     alpha : float, optional
-        Bound on ||dw/dt||; without it the bounds are reported per unit alpha.
+        Bound on ||dw/dt|| (without it, the bounds per unit alpha).
     observer : {"scheduled", "constant"}
         "scheduled": L(v) from the observer LMI at each grid point (decay = that of A + B K unless
         ``observer_decay``); "constant": one L for the whole range with a common Lyapunov matrix.
     observer_decay : float, optional
-        Decay rate [1/s] asked of -L Bw at every grid point (default: that of A + B K there;
-        the slowest of them for a constant L).
+        Decay rate [1/s] asked of -L Bw (default: that of A + B K there; the slowest, constant L).
     K_method : {"lqr", "lmi"}
-        "lqr": K by LQR at each grid point; "lmi": the decay-rate LMI of
-        :func:`qfi_opt.lmi.state_feedback_gains` with a small ||K|| at each grid point, at
-        ``state_decay`` (default: the decay rate of that point's LQR loop), as in
-        :func:`qfi_opt.design`. Either way K is interpolated linearly between grid points and
-        the interval certificates prove what is deployed.
+        "lqr": K by LQR at each grid point; "lmi": as in :func:`qfi_opt.design` at
+        ``state_decay`` (default: that point's LQR rate). K is interpolated linearly between
+        grid points, and the interval certificates prove what is deployed.
     state_decay : float, optional
         Decay rate [1/s] of A + B K for ``K_method="lmi"``.
     max_observer_gain : float, optional
         Bound on ||L|| in the observer LMIs.
-    depth : int
-        Bisections allowed per grid interval before it is reported as not certified.
-    search : {"coarse", "full"}
-        Effort of the pointwise (M, beta) searches (coarse: a few decay rates per point).
+    depth, search : int, {"coarse", "full"}
+        Bisections per grid interval before "not certified"; effort of the (M, beta) searches.
     rate_bound : float, optional
-        Bound on |dv/dt| for the time-varying certificate of an observer without the rate
-        correction; None certifies arbitrarily fast variation with the corrected observer.
+        Bound on |dv/dt| for the time-varying certificate without the rate correction (None:
+        any rate, with the corrected observer).
     progress : callable, optional
-        Called as progress(fraction done, stage) after each stage (for progress bars).
+        progress(fraction done, stage) after each stage.
     uncertain : mapping NAME -> (LO, HI), optional
-        Parameters known only to lie in a box (any but ``parameter``): the gains are designed
-        at the nominal values and ``Schedule.uncertain`` certifies the true car's closed loop
-        for every value of ``parameter`` in the range and every point of the box
-        (:mod:`qfi_opt.robust`). Without it nothing changes.
+        Parameters known only to lie in a box (any but ``parameter``): gains designed at the
+        nominal values; ``Schedule.uncertain`` certifies the true car's closed loop for every
+        ``parameter`` in the range and every point of the box (:mod:`qfi_opt.robust`).
     nominal : mapping NAME -> value, optional
-        The uncertain parameters' nominal values (default the plant's bound values); each
-        inside its range.
+        The uncertain parameters' nominal values, inside their ranges (default the plant's).
     w_max : float, optional
         Bound on ||w||: the robust state and error bounds need it together with ``alpha``.
     splits : mapping NAME -> int, optional
         Cut each uncertain range into that many parts up front (the per-box results).
     refine : int, optional
         Bisections a proven piece of a cell may still take (within ``depth``) to tighten its
-        state and error bounds while they exceed 1.25 times the cell's floor (default
-        :data:`qfi_opt.robust.problem.REFINE`, 8; 0: each piece keeps the bounds of the proof
-        that first succeeds). A piece's halves keep the smaller of their own and its bounds, so
-        more refinement tightens the bounds in practice (the tests check it never loosened one);
-        it is not a theorem cell by cell, because the costliest route (the vertex ellipsoids)
-        runs only on pieces that will not be bisected again. Each level can double the cost of
-        the pieces it bisects. Needs ``uncertain``.
+        bounds while they exceed 1.25 times the cell's floor (default 8, 0: none; each level can
+        double the cost; needs ``uncertain``). Tighter with more in practice, not cell by cell
+        a theorem (:data:`qfi_opt.robust.problem.REFINE`).
     client : dask.distributed.Client, optional
-        Run the chunks on the cluster's workers (:mod:`qfi_opt.distributed`): the uncertain
-        cars' cells, or without ``uncertain`` the runs of ``chunk`` speeds; the results are
+        Run the chunks on the cluster's workers (:mod:`qfi_opt.distributed`); the results are
         those of the same ``chunk`` without a client, to the last bit.
     chunk : int, optional
-        With ``uncertain``: cells per chunk (32 with a client; the cells' results do not depend
-        on it). Without: grid points per chunk, each run of ``chunk`` consecutive speeds
-        designed and certified pointwise as its own joint problem (default: the whole grid as
-        one, with or without a client). The LMIs of a smaller problem take other solver steps,
-        so chunks change the gains and figures in their last bits (every point re-verified);
-        the intervals between grid points, chunk boundaries included, and the time-varying
-        certificate are proven over the whole grid from both ends' designs.
+        With ``uncertain``: cells per chunk (32 with a client; results do not depend on it).
+        Without: runs of ``chunk`` speeds, each designed and certified pointwise as its own joint
+        problem (default: the whole grid), which changes the last bits (every point re-verified;
+        the intervals, chunk boundaries included, proven over the whole grid from both ends).
     stream : str, Path or qfi_opt.distributed.Stream, optional
-        Write the cells to this Parquet file as their chunks finish (one row per grid interval
-        x sub-box) and keep only their summaries (``Schedule.uncertain.cells`` is empty); for
-        grids too large to hold. Needs ``uncertain``.
+        Write the cells to this Parquet file as their chunks finish (a row per interval x
+        sub-box), keeping only summaries (``Schedule.uncertain.cells`` empty); needs ``uncertain``.
     """
     g = _check_grid(plant, parameter, grid)
     opts = _Options(K_method, state_decay, observer_decay, max_observer_gain)
