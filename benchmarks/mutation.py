@@ -95,6 +95,42 @@ _CERTIFY_METHODS = (
 #: How mutmut joins a class and its method in a mutant's name.
 SEP = "\u01c1"
 
+_LMI_FUNCTIONS = (
+    "raise_for_status",
+    "_scale",
+    "_sym",
+    "decay_lmi",
+    "observer_gains",
+    "observer_gain_lmi",
+    "state_feedback_gains",
+    "state_feedback_lmi",
+    "ellipsoid_lmi",
+    "common_lyapunov",
+    "common_observer_gain",
+    "_solve_plain",
+    "vertex_decay_lmi",
+    "vertex_ellipsoid_lmi",
+)
+_SDP_FUNCTIONS = ("_cone_rows", "soc_transform", "small_psd_as_soc", "run_clarabel")
+_SDP_METHODS = tuple(
+    ("BatchSDP", m)
+    for m in (
+        "__init__",
+        "_read_tensor",
+        "_check_map",
+        "_matches",
+        "_pass_small_psd_as_soc",
+        "_probe_map",
+        "_unpack_map",
+        "_set",
+        "_data_at",
+        "_unpack",
+        "_theta",
+        "solve",
+        "_solve_blocks",
+    )
+)
+
 TARGETS: dict[str, Target] = {
     "verify": Target(
         ("qfi_opt/verify.py",),
@@ -149,8 +185,25 @@ TARGETS: dict[str, Target] = {
     ),
     "lmi": Target(
         ("qfi_opt/lmi.py", "qfi_opt/sdp.py"),
-        ("tests/test_proof_lmi.py",),
+        # test_proof_sdp and test_midsize build BatchSDPs of their own: the templates of the LMIs
+        # are cached before a mutant is switched on, so only these reach BatchSDP.__init__'s steps
+        ("tests/test_proof_lmi.py", "tests/test_proof_sdp.py", "tests/test_midsize.py"),
+        mutants=(
+            *(f"qfi_opt.lmi.x_{f}__mutmut_*" for f in _LMI_FUNCTIONS),
+            f"qfi_opt.lmi.x{SEP}SolveStats{SEP}as_dict__mutmut_*",
+            *(f"qfi_opt.sdp.x_{f}__mutmut_*" for f in _SDP_FUNCTIONS),
+            *(f"qfi_opt.sdp.x{SEP}{c}{SEP}{m}__mutmut_*" for c, m in _SDP_METHODS),
+            f"qfi_opt.sdp.x{SEP}BatchResult{SEP}ok__mutmut_*",
+        ),
         constants=(("qfi_opt/lmi.py", "DELTA"),),
+    ),
+    "l1_bound": Target(
+        ("qfi_opt/l1_bound.py",),
+        ("tests/test_proof_l1.py",),
+    ),
+    "direction_bound": Target(
+        ("qfi_opt/direction_bound.py",),
+        ("tests/test_direction_bound.py",),
     ),
     "plant": Target(
         ("qfi_opt/plant.py",),

@@ -276,3 +276,204 @@ def test_constant_observer_gain_is_the_minimum_norm_gain():
     assert np.linalg.norm(L[0]) == pytest.approx(np.linalg.norm(ref.x), rel=GAIN_RTOL)
     np.testing.assert_allclose(L[0], ref.x, rtol=1e-4)
     assert all(float(L[0] @ b[:, 0]) >= decay for b in Bw)
+
+
+def test_observer_gains_of_several_disturbances_in_closed_form():
+    # Bw = sigma U[:, :nw] (orthonormal columns): with W = Z U the LMI is
+    # sym(W_1) - decay P >= delta I / sigma, whose minimum-norm point is P = I,
+    # W = [(decay + delta) / sigma I, 0] (a matrix of norm c with symmetric part >= c I is c I),
+    # so L = Z = (decay + delta) Bw' / sigma^2; three instances in one batch, each its own
+    rng = np.random.default_rng(4)
+    sigmas, decays = [2.0, 0.5, 3.0], np.array([0.7, 2.0, 0.25])
+    Us = [np.linalg.qr(rng.standard_normal((3, 3)))[0] for _ in sigmas]
+    Bw = np.stack([s * U[:, :2] for s, U in zip(sigmas, Us, strict=True)])
+    L, res = lmi.observer_gains(Bw, decays)
+    assert res.status == ["Solved"] * 3
+    for k, s in enumerate(sigmas):
+        delta = lmi.DELTA * max(1.0, float(np.abs(Bw[k]).max())) * max(1.0, decays[k])
+        want = (decays[k] + delta) * Bw[k].T / s**2
+        # the optimum value (||L|| = ||Z||, what the LMI minimises) to Clarabel's tolerance, the
+        # minimiser only to ~sqrt of it
+        norm = np.linalg.norm(L[k], 2)
+        assert norm == pytest.approx((decays[k] + delta) / s, rel=GAIN_RTOL)
+        np.testing.assert_allclose(L[k], want, rtol=0, atol=1e-3 * np.abs(want).max())
+
+
+def test_observer_gain_bound_is_imposed():
+    # ||Z|| <= max_norm: above the optimum the answer is the same, below it the LMI is
+    # infeasible and observer_gain_lmi says so (InfeasibleError, the bound named)
+    Bw = qfi_opt.load_model("four_wheel_steering").linearize().Bw
+    decay = 1.0
+    free, stats = lmi.observer_gain_lmi(Bw, decay)
+    best = float(np.linalg.norm(free))
+    bounded, bstats = lmi.observer_gain_lmi(Bw, decay, max_norm=2 * best)
+    np.testing.assert_allclose(bounded, free, rtol=GAIN_RTOL)
+    assert stats.status == bstats.status == "Solved"
+    assert "||L|| <= " in bstats.what and "||L||" not in stats.what
+    with pytest.raises(qfi_opt.InfeasibleError, match=rf"decay 1, \|\|L\|\| <= {0.5 * best:g}\)"):
+        lmi.observer_gain_lmi(Bw, decay, max_norm=0.5 * best)
+    _, res = lmi.observer_gains(np.stack([Bw, Bw]), np.array([decay, decay]), 0.5 * best)
+    assert res.status == ["PrimalInfeasible"] * 2
+
+
+def test_solve_stats_and_status_rules():
+    st = lmi.SolveStats("an LMI", "Solved", 7, 0.25)
+    assert st.as_dict() == {
+        "what": "an LMI",
+        "status": "Solved",
+        "iterations": 7,
+        "solve_time_s": 0.25,
+    }
+    assert lmi.raise_for_status("Solved", "an LMI") is None
+    with pytest.raises(qfi_opt.InfeasibleError, match=r"^an LMI: the LMI is infeasible \(Clar"):
+        lmi.raise_for_status("PrimalInfeasible", "an LMI")
+    with pytest.raises(qfi_opt.InfeasibleError, match=r"infeasible \(Clarabel: .*\); try this$"):
+        lmi.raise_for_status("PrimalInfeasible", "an LMI", "try this")
+    for status in ("AlmostSolved", "MaxIterations", "DualInfeasible", "NumericalError"):
+        with pytest.raises(qfi_opt.SolverError, match=rf"^an LMI: .*'{status}'.*rescaling"):
+            lmi.raise_for_status(status, "an LMI", "a hint")
+
+
+# --- the vertex LMIs (robust pieces) ----------------------------------------------------------------
+def triangular_common_min_cond(mats: list[tuple[float, float, float]], beta: float) -> float:
+    """min cond P over P > 0 with F_k'P + P F_k <= 2 beta P for every F_k = [[-l1, a], [0, -l2]]
+    of ``mats``: as in :func:`triangular_min_cond`, each F_k asks r >= r_min_k(q), so
+    r = max(max_k r_min_k(q), 1 + 2 q^2), then minimise over q."""
+
+    def cond(q: float) -> float:
+        r = 1 + 2 * q * q
+        for l1, l2, a in mats:
+            h = 2 * beta + l1 + l2
+            r = max(r, ((q * h - a) ** 2 / (2 * (beta + l1)) + 2 * q * a) / (2 * (beta + l2)))
+        s, d = (1 + r) / 2, math.hypot((r - 1) / 2, q)
+        return (s + d) / (s - d)
+
+    g = min(min(l1, l2) + beta for l1, l2, _ in mats)
+    span = 4 * (1 + max(abs(a) for *_, a in mats) / g)
+    qs = np.linspace(-span, span, 1601)
+    q0 = qs[np.argmin([cond(q) for q in qs])]
+    step = qs[1] - qs[0]
+    res = scipy.optimize.minimize_scalar(
+        cond, bounds=(q0 - step, q0 + step), method="bounded", options={"xatol": 1e-13}
+    )
+    return float(min(res.fun, cond(q0)))
+
+
+#: Pairs of triangular vertices: the first two with a common optimum above that of either
+#: alone (neither constraint may be dropped), the last with different diagonals.
+VERTEX_PAIRS = [
+    [(1.0, 2.0, 5.0), (1.0, 2.0, -5.0)],
+    [(0.5, 2.0, 4.0), (0.5, 2.0, -4.0)],
+    [(1.0, 1.5, 3.0), (1.5, 1.0, -4.0)],
+]
+
+
+@pytest.mark.parametrize("mats", VERTEX_PAIRS)
+def test_vertex_decay_lmi_is_the_common_optimum(mats):
+    # two instances (two rates) and both vertex orders; every vertex's LMI holds, and cond P is
+    # the common optimum, above each vertex's own optimum
+    F = np.array([[[-l1, a], [0.0, -l2]] for l1, l2, a in mats])
+    s = min(min(l1, l2) for l1, l2, _ in mats)
+    betas = np.array([-0.3 * s, -0.7 * s])
+    for order in (F, F[::-1]):
+        res = lmi.vertex_decay_lmi(np.stack([order, order]), betas)
+        assert res.status == ["Solved"] * 2
+        for k, beta in enumerate(betas):
+            P = 0.5 * (res.values["P"][k] + res.values["P"][k].T)
+            for Fk in F:
+                assert np.linalg.eigvalsh(Fk.T @ P + P @ Fk - 2 * beta * P)[-1] < 0
+            w = np.linalg.eigvalsh(P)
+            want = triangular_common_min_cond(mats, beta)
+            alone = max(triangular_min_cond(*m, beta) for m in mats)
+            if mats[0][:2] == mats[1][:2]:
+                assert want > alone * (1 + 1e-2)  # the pair is harder than each vertex
+            assert w[0] >= 1 - 1e-6 and res.values["t"][k] >= w[-1] * (1 - 1e-6)
+            assert want * (1 - 1e-9) <= w[-1] / w[0] <= want * (1 + COND_RTOL), (w, want)
+
+
+def test_vertex_decay_lmi_solves_each_instance_alone():
+    # an infeasible instance (a rate faster than a vertex's abscissa) between two solvable
+    # ones: only it fails, and the others keep their optima
+    mats = VERTEX_PAIRS[1]
+    F = np.array([[[-l1, a], [0.0, -l2]] for l1, l2, a in mats])
+    betas = np.array([-0.2, -0.9, -0.3])
+    res = lmi.vertex_decay_lmi(np.stack([F, F, F]), betas)
+    assert res.status[1] == "PrimalInfeasible" and res.status[0] == res.status[2] == "Solved"
+    assert res.values["P"].shape == (3, 2, 2) and res.values["t"].shape == (3,)
+    for k in (0, 2):
+        w = np.linalg.eigvalsh(res.values["P"][k])
+        want = triangular_common_min_cond(mats, betas[k])
+        assert want * (1 - 1e-9) <= w[-1] / w[0] <= want * (1 + COND_RTOL)
+    assert res.iterations > 0 and res.solve_time > 0
+
+
+def _two_input_lyapunov(F, G1, G2, lam, s):
+    """The smallest Q with F Q + Q F' + lam Q + G1 G1' / mu1 + G2 G2' / mu2 <= 0 (the Schur
+    complement of the vertex ellipsoid LMI, mu1 = s lam, mu2 = (1 - s) lam): scipy's
+    Bartels-Stewart solution of the equation."""
+    nz = F.shape[0]
+    C = G1 @ G1.T / (s * lam) + G2 @ G2.T / ((1 - s) * lam)
+    return scipy.linalg.solve_continuous_lyapunov(F + lam / 2 * np.eye(nz), -C)
+
+
+def _vertex_ellipsoid_case():
+    n, nw = 2, 2
+    F = np.array(
+        [
+            [-1.0, 2.0, 0.5, 0.0],
+            [0.0, -2.0, 0.0, 1.0],
+            [0.0, 0.0, -1.5, 0.3],
+            [0.0, 0.0, 0.0, -1.2],
+        ]
+    )
+    G1 = np.array([[0.3, 0.0], [0.1, 0.2], [-1.0, 0.4], [0.0, -0.8]])
+    G2 = 0.5 * np.vstack([np.zeros((n, nw)), -np.eye(nw)])
+    return n, F, G1, G2
+
+
+@pytest.mark.parametrize("error", [False, True])
+def test_vertex_ellipsoid_lmi_is_the_lyapunov_optimum(error):
+    # vertices (F, G1) and (F, G1 / 2), in both orders: the first dominates, so the common
+    # optimum is its Lyapunov solution; a second vertex (F', G1) with another F only raises it
+    n, F, G1, G2 = _vertex_ellipsoid_case()
+    rows = slice(n, None) if error else slice(0, n)
+    lams, s = np.array([1.0, 0.6]), np.array([0.4, 0.7])
+    delta = np.full(2, 1e-8)
+    wants = []
+    for lam, sk in zip(lams, s, strict=True):
+        Q = _two_input_lyapunov(F, G1, G2, lam, sk)
+        wants.append(np.linalg.eigvalsh(Q[rows, rows])[-1])
+    for Fv, Gv in (
+        (np.stack([F, F]), np.stack([G1, 0.5 * G1])),
+        (np.stack([F, F]), np.stack([0.5 * G1, G1])),
+    ):
+        res = lmi.vertex_ellipsoid_lmi(
+            np.stack([Fv, Fv]), np.stack([Gv, Gv]), G2, lams, s, delta, n, error=error
+        )
+        assert res.status == ["Solved"] * 2
+        for k, want in enumerate(wants):
+            t = res.values["t"][k]
+            assert want * (1 - 1e-6) <= t <= want * (1 + ELLIPSOID_RTOL), (t, want, k)
+            Q = 0.5 * (res.values["Q"][k] + res.values["Q"][k].T)
+            assert np.linalg.eigvalsh(Q[rows, rows])[-1] <= t * (1 + 1e-6)
+    # a second F: the common Q satisfies both vertices' LMIs and lies above both optima
+    F2 = F.copy()
+    F2[0, 1], F2[1, 0] = -1.0, 0.8
+    res = lmi.vertex_ellipsoid_lmi(
+        np.stack([F, F2])[None],
+        np.stack([G1, G1])[None],
+        G2,
+        lams[:1],
+        s[:1],
+        delta[:1],
+        n,
+        error=error,
+    )
+    assert res.ok[0]
+    Q = 0.5 * (res.values["Q"][0] + res.values["Q"][0].T)
+    lam, sk = lams[0], s[0]
+    for Fk in (F, F2):
+        S = Fk @ Q + Q @ Fk.T + lam * Q + G1 @ G1.T / (sk * lam) + G2 @ G2.T / ((1 - sk) * lam)
+        assert np.linalg.eigvalsh(S)[-1] <= 1e-6
+        ref = _two_input_lyapunov(Fk, G1, G2, lam, sk)
+        assert res.values["t"][0] >= np.linalg.eigvalsh(ref[rows, rows])[-1] * (1 - 1e-6)
