@@ -309,7 +309,9 @@ def test_observer_gain_bound_is_imposed():
     bounded, bstats = lmi.observer_gain_lmi(Bw, decay, max_norm=2 * best)
     np.testing.assert_allclose(bounded, free, rtol=GAIN_RTOL)
     assert stats.status == bstats.status == "Solved"
-    assert "||L|| <= " in bstats.what and "||L||" not in stats.what
+    assert bstats.what == f"observer-gain LMI (decay 1, ||L|| <= {2 * best:g})"
+    assert stats.what == "observer-gain LMI (decay 1)"
+    assert stats.iterations > 0 and stats.solve_time > 0
     with pytest.raises(qfi_opt.InfeasibleError, match=rf"decay 1, \|\|L\|\| <= {0.5 * best:g}\)"):
         lmi.observer_gain_lmi(Bw, decay, max_norm=0.5 * best)
     _, res = lmi.observer_gains(np.stack([Bw, Bw]), np.array([decay, decay]), 0.5 * best)
@@ -325,7 +327,9 @@ def test_solve_stats_and_status_rules():
         "solve_time_s": 0.25,
     }
     assert lmi.raise_for_status("Solved", "an LMI") is None
-    with pytest.raises(qfi_opt.InfeasibleError, match=r"^an LMI: the LMI is infeasible \(Clar"):
+    with pytest.raises(
+        qfi_opt.InfeasibleError, match=r"^an LMI: the LMI is infeasible \(Clar.*\)$"
+    ):
         lmi.raise_for_status("PrimalInfeasible", "an LMI")
     with pytest.raises(qfi_opt.InfeasibleError, match=r"infeasible \(Clarabel: .*\); try this$"):
         lmi.raise_for_status("PrimalInfeasible", "an LMI", "try this")
@@ -380,8 +384,11 @@ def test_vertex_decay_lmi_is_the_common_optimum(mats):
         assert res.status == ["Solved"] * 2
         for k, beta in enumerate(betas):
             P = 0.5 * (res.values["P"][k] + res.values["P"][k].T)
-            for Fk in F:
-                assert np.linalg.eigvalsh(Fk.T @ P + P @ Fk - 2 * beta * P)[-1] < 0
+            # the strictness margin DELTA * scale (scale: the largest entry), to the solver's
+            # tolerance, at the vertex that limits P (the tightest one)
+            margin = lmi.DELTA * max(1.0, np.abs(F).max())
+            tops = [np.linalg.eigvalsh(Fk.T @ P + P @ Fk - 2 * beta * P)[-1] for Fk in F]
+            assert max(tops) <= -0.9 * margin and max(tops) >= -1.1 * margin
             w = np.linalg.eigvalsh(P)
             want = triangular_common_min_cond(mats, beta)
             alone = max(triangular_min_cond(*m, beta) for m in mats)
@@ -444,13 +451,13 @@ def test_vertex_ellipsoid_lmi_is_the_lyapunov_optimum(error):
         Q = _two_input_lyapunov(F, G1, G2, lam, sk)
         wants.append(np.linalg.eigvalsh(Q[rows, rows])[-1])
     for Fv, Gv in (
-        (np.stack([F, F]), np.stack([G1, 0.5 * G1])),
+        (np.stack([F, F, F]), np.stack([G1, 0.5 * G1, -0.7 * G1])),
         (np.stack([F, F]), np.stack([0.5 * G1, G1])),
     ):
         res = lmi.vertex_ellipsoid_lmi(
             np.stack([Fv, Fv]), np.stack([Gv, Gv]), G2, lams, s, delta, n, error=error
         )
-        assert res.status == ["Solved"] * 2
+        assert res.status == ["Solved"] * 2 and res.iterations > 0 and res.solve_time > 0
         for k, want in enumerate(wants):
             t = res.values["t"][k]
             assert want * (1 - 1e-6) <= t <= want * (1 + ELLIPSOID_RTOL), (t, want, k)
