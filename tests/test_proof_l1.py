@@ -142,3 +142,58 @@ def test_spectral_norm_upper_is_an_upper_bound_and_tight():
     assert (up >= true).all()
     assert (up <= true * (1 + 1e-6)).all()
     assert (up <= np.linalg.norm(X, "fro", axis=(1, 2)) * (1 + 1e-12)).all()
+
+
+@pytest.mark.parametrize("shape", [(3, 4), (4, 3)])
+def test_spectral_norm_upper_covers_every_member_of_the_enclosure(shape):
+    # the member mid + rad * sign(u v') (u, v the top singular vectors of mid) has norm about
+    # ||mid|| + rad sum |u_i| |v_j|: the radius term is needed, and the bound covers it
+    rng = np.random.default_rng(7)
+    X = rng.normal(size=(20, *shape))
+    rad = np.full_like(X, 1e-6)
+    up = spectral_norm_upper(Enclosure(X, rad))
+    for k in range(X.shape[0]):
+        U_, _, Vt = np.linalg.svd(X[k])
+        Y = X[k] + rad[k] * np.sign(np.outer(U_[:, 0], Vt[0]))
+        top = np.linalg.norm(Y, 2)
+        assert top > np.linalg.norm(X[k], 2) + 1e-6  # the corner is outside ||mid||
+        assert up[k] >= top * (1 + 1e-14)
+        assert up[k] <= top + 2 * np.linalg.norm(rad[k])  # the Frobenius radius, no more
+    # a row: the Frobenius bound, which its worst member || |mid| + rad || attains; a
+    # non-finite radius: no bound
+    row = Enclosure(X[:, :1, :], rad[:, :1, :])
+    fro = np.linalg.norm(np.abs(X[:, 0, :]) + rad[:, 0, :], axis=1)
+    assert (spectral_norm_upper(row) >= fro).all()
+    assert (spectral_norm_upper(row) <= fro * (1 + 1e-12)).all()
+    bad = Enclosure(X[:2], np.where(np.arange(shape[1]) == 0, np.inf, rad[:2]))
+    assert np.isposinf(spectral_norm_upper(bad)).all()
+
+
+@pytest.mark.parametrize("eps", [0.0, 1e-3])
+def test_tail_bound_is_tight_for_a_normal_matrix(eps):
+    # A = -I, P = I, M = 1, beta = -1: exp(A t) = Phi + e with Phi = (e^-t - eps) I and e = eps I
+    # (||e||_P = eps); the tail int_t^inf ||exp(A s)|| ds is e^-t exactly, and both of _tail's
+    # bounds are ||Phi|| + eps = e^-t: each term is needed, and the bound is no looser
+    l1 = importlib.import_module("qfi_opt.l1_bound")
+    n, t = 3, 2.0
+    tail = math.exp(-t)
+    st = l1._State(((tail - eps) * np.eye(n))[None], np.array([eps]), np.zeros(1))
+    for C, G in (
+        (np.eye(n), np.eye(n)),
+        (np.eye(n)[:1], np.eye(n)[:, :2]),
+        (np.eye(n)[:1], np.eye(n)[:, :1]),  # one column: the plain bound is tight too
+    ):
+        got = l1._tail(st, C, G, np.ones(1), -np.ones(1), np.eye(n)[None])
+        assert Fraction(float(got[0])) >= Fraction(tail)
+        assert got[0] <= tail * (1 + 1e-12)
+    # beta = -2 halves the tail (the factor 1 / |beta|); M = 2 with P = diag(1, 1, 4) (cond 4):
+    # a sound bound, and a P with lambda_min <= 0 gives the plain bound, whose ||Phi G|| is
+    # the Frobenius norm (sqrt(n) ||Phi||)
+    got = l1._tail(st, np.eye(n), np.eye(n), np.ones(1), np.array([-2.0]), np.eye(n)[None])
+    assert tail / 2 <= got[0] <= tail / 2 * (1 + 1e-12)
+    P = np.diag([1.0, 1.0, 4.0])[None]
+    got = l1._tail(st, np.eye(n), np.eye(n), np.array([2.0]), -np.ones(1), P)
+    assert got[0] >= tail
+    plain = 2.0 * (math.sqrt(n) * (tail - eps) + 2.0 * eps)
+    bad = l1._tail(st, np.eye(n), np.eye(n), np.array([2.0]), -np.ones(1), -P)
+    assert plain <= bad[0] <= plain * (1 + 1e-12)
