@@ -217,7 +217,7 @@ class BatchSDP:
         np.add.at(vals, (T.col[in_A], pos), -T.data[in_A])
         bs = np.zeros((len(cols), m))
         np.add.at(bs, (T.col[~in_A], row[~in_A]), T.data[~in_A])
-        cs = q[:nx, :].T.toarray()
+        cs = q[:nx, cols].T.toarray()
         self._A0, self._Ak = vals[-1], vals[:-1]
         self._b0, self._bk = bs[-1], bs[:-1]
         self._c0, self._ck = cs[-1], cs[:-1]

@@ -106,7 +106,9 @@ def test_the_data_map_is_cvxpys_data_at_any_parameter_value():
     rng = np.random.default_rng(3)
     maps = {"read": _map_of(tpl)}
     base, _, _ = tpl._data_at(np.zeros(p))
-    assert tpl._check_map(base)
+    # the map is read off the tensor (the fast path), not probed
+    assert tpl._read_tensor(base) and tpl._check_map(base)
+    np.testing.assert_array_equal(tpl._Ak, maps["read"][1])
     tpl._probe_map(base)
     maps["probed"] = _map_of(tpl)
     for _ in range(3):
@@ -225,6 +227,7 @@ def test_cone_rows_and_the_soc_transform():
     psd, nn = clarabel.PSDTriangleConeT, clarabel.NonnegativeConeT
     soc, zero = clarabel.SecondOrderConeT, clarabel.ZeroConeT
     assert sdp._cone_rows(psd(3)) == 6 and sdp._cone_rows(psd(2)) == 3
+    assert type(sdp._cone_rows(psd(4))) is int
     assert sdp._cone_rows(zero(4)) == 4 and sdp._cone_rows(nn(2)) == 2
     assert sdp._cone_rows(soc(5)) == 5 and sdp._cone_rows(clarabel.ExponentialConeT()) is None
     # nothing to pass, or a cone type not handled: None (and the data unchanged)
@@ -233,6 +236,11 @@ def test_cone_rows_and_the_soc_transform():
     A, b = sp.csc_matrix(np.ones((8, 1))), np.arange(8.0)
     same = sdp.small_psd_as_soc(A, b, [psd(3), nn(2)])
     assert same[0] is A and same[1] is b
+    # only 1 x 1 PSD cones: nonnegative ones, the rows unchanged
+    tr = sdp.soc_transform([psd(1), nn(2), psd(1)])
+    assert tr is not None
+    assert [(type(c), int(c.dim)) for c in tr[1]] == [(nn, 1), (nn, 2), (nn, 1)]
+    np.testing.assert_array_equal(tr[0].toarray(), np.eye(4))
     cones = [zero(1), psd(2), nn(2), psd(1), soc(3), psd(3), psd(2)]
     tr = sdp.soc_transform(cones)
     assert tr is not None
