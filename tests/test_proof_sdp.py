@@ -27,12 +27,14 @@ VALUE_ATOL = 1e-4
 
 
 def _problem(n: int):
-    """min t + w'z s.t. P >= I, P <= t I, F'P + PF - 2 beta P <= -delta I, ||z|| <= 1, z >= -g:
-    matrix, vector and scalar parameters in A, b and c; a symmetric, a vector and a scalar
-    variable, and an affine expression of them as an output (not a selection of x)."""
+    """min t + w'z s.t. P >= I, P <= t I, F'P + PF - 2 beta P <= -delta I, ||z|| <= 1, z >= -g,
+    Y = H: matrix, vector and scalar parameters in A, b and c; a symmetric, a vector, a scalar
+    and a non-square variable, and an affine expression of them as an output (not a selection
+    of x)."""
     F, beta, delta = cp.Parameter((n, n)), cp.Parameter(), cp.Parameter()
-    w, g = cp.Parameter(n), cp.Parameter(n)
+    w, g, H = cp.Parameter(n), cp.Parameter(n), cp.Parameter((n, 2))
     P, t, z = cp.Variable((n, n), symmetric=True), cp.Variable(), cp.Variable(n)
+    Y = cp.Variable((n, 2))
     G = F.T @ P + P @ F - 2 * beta * P
     cons = [
         P >> np.eye(n),
@@ -40,22 +42,23 @@ def _problem(n: int):
         0.5 * (G + G.T) << -delta * np.eye(n),
         cp.norm(z, 2) <= 1,
         z >= -g,
+        Y == H,
     ]
     prob = cp.Problem(cp.Minimize(t + w @ z), cons)
-    params = [F, beta, delta, w, g]
-    outputs = {"P": P, "t": t, "z": z, "u": 2 * t - z[0] + 1.0}
+    params = [F, beta, delta, w, g, H]
+    outputs = {"P": P, "t": t, "z": z, "Y": Y, "u": 2 * t - z[0] + 1.0}
     return prob, params, outputs
 
 
 def _instances(n: int, N: int, seed: int = 0):
-    """N triangular (non-normal) F, their rates, w and g, with delta shared."""
+    """N triangular (non-normal) F, their rates, w, g and H, with delta shared."""
     rng = np.random.default_rng(seed)
     F = np.stack([np.triu(rng.uniform(-3, 3, (n, n)), 1) for _ in range(N)])
     diag = rng.uniform(1.0, 2.0, (N, n))
     F[:, np.arange(n), np.arange(n)] = -diag
     beta = -0.5 * diag.min(axis=1)
     w, g = rng.standard_normal((N, n)), np.full((N, n), 2.0)
-    return F, beta, 1e-3, w, g
+    return F, beta, 1e-3, w, g, rng.standard_normal((N, n, 2))
 
 
 def _reference(prob, params, outputs, values):
@@ -73,19 +76,21 @@ def test_batched_solve_is_cvxpys_solve_of_each_instance(n, soc):
     assert any(isinstance(c, clarabel.PSDTriangleConeT) and c.dim == 2 for c in tpl.cones) == (
         n == 2 and not soc
     )
-    F, beta, delta, w, g = _instances(n, 3)
-    res = tpl.solve(F, beta, delta, w, g)
+    F, beta, delta, w, g, H = _instances(n, 3)
+    res = tpl.solve(F, beta, delta, w, g, H)
     assert res.status == ["Solved"] * 3 and res.ok.all()
     assert res.values["P"].shape == (3, n, n) and res.values["z"].shape == (3, n)
     assert res.values["t"].shape == (3,) and res.values["u"].shape == (3,)
     for k in range(3):
-        status, value, ref = _reference(prob, params, outputs, (F[k], beta[k], delta, w[k], g[k]))
+        values = (F[k], beta[k], delta, w[k], g[k], H[k])
+        status, value, ref = _reference(prob, params, outputs, values)
         assert status == "optimal"
         got = res.values["t"][k] + w[k] @ res.values["z"][k]
         assert got == pytest.approx(value, rel=SOLVE_RTOL)
         # t and z are unique (the objective separates), P need not be: it is feasible
         for key in ("t", "z", "u"):
             np.testing.assert_allclose(res.values[key][k], ref[key], rtol=0, atol=VALUE_ATOL)
+        np.testing.assert_allclose(res.values["Y"][k], H[k], rtol=0, atol=1e-7)
         P, Fk = res.values["P"][k], F[k]
         assert np.linalg.eigvalsh(P)[0] >= 1 - 1e-7
         assert np.linalg.eigvalsh(P)[-1] <= res.values["t"][k] + 1e-7
@@ -102,7 +107,7 @@ def test_the_data_map_is_cvxpys_data_at_any_parameter_value():
     prob, params, outputs = _problem(3)
     tpl = sdp.BatchSDP(prob, params, outputs)
     p = sum(tpl._sizes)
-    assert p == 9 + 1 + 1 + 3 + 3
+    assert p == 9 + 1 + 1 + 3 + 3 + 6
     rng = np.random.default_rng(3)
     maps = {"read": _map_of(tpl)}
     base, _, _ = tpl._data_at(np.zeros(p))
@@ -178,17 +183,23 @@ def test_an_unsolved_instance_is_solved_alone_and_keeps_its_status():
     # the others keep cvxpy's optimum, and the iterations and times add up
     prob, params, outputs = _problem(2)
     tpl = sdp.BatchSDP(prob, params, outputs)
-    F, beta, delta, w, g = _instances(2, 3, seed=1)
+    assert any(isinstance(c, clarabel.PSDTriangleConeT) and c.dim == 2 for c in tpl.cones)
+    F, beta, delta, w, g, H = _instances(2, 3, seed=1)
+    alone = [tpl.solve(F[k], beta[k], delta, w[k], g[k], H[k]) for k in range(3)]
+    # all solvable: one joint solve, fewer iterations than the three alone
+    joint = tpl.solve(F, beta, delta, w, g, H)
+    assert joint.status == ["Solved"] * 3
+    assert joint.iterations < sum(a.iterations for a in alone)
     beta[1] = -5.0  # faster than F[1]'s eigenvalues (>= -2): infeasible
-    res = tpl.solve(F, beta, delta, w, g)
+    res = tpl.solve(F, beta, delta, w, g, H)
     assert res.status == ["Solved", "PrimalInfeasible", "Solved"]
     assert res.ok.tolist() == [True, False, True]
-    alone = [tpl.solve(F[k], beta[k], delta, w[k], g[k]) for k in range(3)]
+    alone = [tpl.solve(F[k], beta[k], delta, w[k], g[k], H[k]) for k in range(3)]
     assert [a.status[0] for a in alone] == res.status
     assert res.iterations > sum(a.iterations for a in alone)
     assert res.solve_time > 0 and all(a.solve_time > 0 for a in alone)
     for k in (0, 2):
-        _, value, _ = _reference(prob, params, outputs, (F[k], beta[k], delta, w[k], g[k]))
+        _, value, _ = _reference(prob, params, outputs, (F[k], beta[k], delta, w[k], g[k], H[k]))
         got = res.values["t"][k] + w[k] @ res.values["z"][k]
         assert got == pytest.approx(value, rel=SOLVE_RTOL)
         np.testing.assert_allclose(res.values["z"][k], alone[k].values["z"][0], atol=VALUE_ATOL)
@@ -197,29 +208,31 @@ def test_an_unsolved_instance_is_solved_alone_and_keeps_its_status():
 def test_overrides_apply_to_their_solve_only():
     prob, params, outputs = _problem(2)
     tpl = sdp.BatchSDP(prob, params, outputs)
-    F, beta, delta, w, g = _instances(2, 2)
-    cut = tpl.solve(F, beta, delta, w, g, overrides={"max_iter": 2})
+    F, beta, delta, w, g, H = _instances(2, 2)
+    cut = tpl.solve(F, beta, delta, w, g, H, overrides={"max_iter": 2})
     assert cut.status == ["MaxIterations"] * 2 and cut.iterations <= 3 * 2
-    assert tpl.solve(F, beta, delta, w, g).status == ["Solved"] * 2
-    loose = tpl.solve(F, beta, delta, w, g, overrides=sdp.SEARCH_SETTINGS)
+    assert tpl.solve(F, beta, delta, w, g, H).status == ["Solved"] * 2
+    loose = tpl.solve(F, beta, delta, w, g, H, overrides=sdp.SEARCH_SETTINGS)
     assert loose.status == ["Solved"] * 2
 
 
-def test_run_clarabel_reports_an_exception_as_a_status():
+def test_run_clarabel_reports_an_exception_as_a_status(capfd):
     A = sp.csc_matrix(np.array([[1.0, 0.0], [0.0, 1.0]]))
     b = np.array([np.nan, 1.0])
     sol = sdp.run_clarabel(np.ones(2), A, b, [clarabel.NonnegativeConeT(3)])
     assert str(sol.status).startswith("SolverException (")
     assert sol.x.shape == (2,) and np.isnan(sol.x).all() and sol.iterations == 0
+    assert sol.solve_time == 0.0
     ok = sdp.run_clarabel(np.ones(2), -A, np.zeros(2), [clarabel.NonnegativeConeT(2)])
     assert str(ok.status) == "Solved"  # min x1 + x2 s.t. x >= 0
     np.testing.assert_allclose(ok.x, 0.0, atol=1e-8)
+    assert capfd.readouterr().out == ""  # Clarabel is silent
 
 
 def test_a_problem_that_is_not_dpp_is_refused():
     p, q, x = cp.Parameter(), cp.Parameter(), cp.Variable()
     prob = cp.Problem(cp.Minimize(x), [p * q * x >= 1])
-    with pytest.raises(ValueError, match="must be DPP"):
+    with pytest.raises(ValueError, match=r"^the problem must be DPP$"):
         sdp.BatchSDP(prob, [p, q], {"x": x})
 
 
@@ -268,16 +281,18 @@ def test_shared_and_per_instance_values_broadcast():
     # stacked (N, ...) are per instance; matrices are flattened column-major (F not symmetric)
     prob, params, outputs = _problem(2)
     tpl = sdp.BatchSDP(prob, params, outputs)
-    F, beta, delta, w, g = _instances(2, 3, seed=2)
-    theta = tpl._theta([F, beta, delta, w[0], g])
-    assert theta.shape == (3, 4 + 1 + 1 + 2 + 2)
+    F, beta, delta, w, g, H = _instances(2, 3, seed=2)
+    theta = tpl._theta([F, beta, delta, w[0], g, H])
+    assert theta.shape == (3, 4 + 1 + 1 + 2 + 2 + 4)
     for k in range(3):
         np.testing.assert_array_equal(theta[k, :4], F[k].ravel(order="F"))
         assert theta[k, 4] == beta[k] and theta[k, 5] == delta
         np.testing.assert_array_equal(theta[k, 6:8], w[0])
-    one = tpl._theta([F[0], beta[0], delta, w[0], g[0]])
-    assert one.shape == (1, 10)
+        np.testing.assert_array_equal(theta[k, 10:], H[k].ravel(order="F"))
+    one = tpl._theta([F[0], beta[0], delta, w[0], g[0], H[0]])
+    assert one.shape == (1, 14)
     np.testing.assert_array_equal(one[0], theta[0])
     tpl._set(theta[1])
     np.testing.assert_array_equal(params[0].value, F[1])
+    np.testing.assert_array_equal(params[5].value, H[1])
     assert params[1].value == beta[1] and isinstance(params[1].value, float)
