@@ -101,10 +101,17 @@ def test_batched_solve_is_cvxpys_solve_of_each_instance(n, soc):
         np.testing.assert_array_equal(res.values["P"][k], res.values["P"][k].T)
 
 
-def test_the_data_map_is_cvxpys_data_at_any_parameter_value():
+#: Orders of _problem's parameters [F, beta, delta, w, g, H]: as built (the first one in A
+#: only), w first (in c) and g first (in b), so that each part of the map has a first entry.
+ORDERS = [(0, 1, 2, 3, 4, 5), (3, 5, 0, 1, 2, 4), (4, 3, 5, 2, 1, 0)]
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_the_data_map_is_cvxpys_data_at_any_parameter_value(order):
     # the map read off the tensor, and the one probed at the unit vectors, give cvxpy's A, b, c
     # at random parameter values; a wrong map or reference of the wrong shape does not match
     prob, params, outputs = _problem(3)
+    params = [params[k] for k in order]
     tpl = sdp.BatchSDP(prob, params, outputs)
     p = sum(tpl._sizes)
     assert p == 9 + 1 + 1 + 3 + 3 + 6
@@ -296,3 +303,31 @@ def test_shared_and_per_instance_values_broadcast():
     np.testing.assert_array_equal(params[0].value, F[1])
     np.testing.assert_array_equal(params[5].value, H[1])
     assert params[1].value == beta[1] and isinstance(params[1].value, float)
+
+
+class _WrongRead(sdp.BatchSDP):
+    """A BatchSDP whose tensor reading goes wrong in one part of the map (after reading)."""
+
+    part = "_Ak"
+
+    def _read_tensor(self, data):
+        ok = super()._read_tensor(data)
+        if ok:
+            wrong = np.array(getattr(self, self.part), copy=True)
+            wrong[-1] += 1.0
+            setattr(self, self.part, wrong)
+        return ok
+
+
+@pytest.mark.parametrize("part", ["_Ak", "_bk", "_ck", "_A0", "_b0"])
+def test_a_wrongly_read_map_is_caught_and_probed(part):
+    # the check against cvxpy's data (at zero and at a random value) refuses the wrong map, and
+    # the map is then probed: the answers are cvxpy's
+    prob, params, outputs = _problem(2)
+    params = [params[k] for k in ORDERS[2]] if part in ("_bk", "_b0") else params
+    params = [params[k] for k in ORDERS[1]] if part == "_ck" else params
+    tpl = type("Wrong", (_WrongRead,), {"part": part})(prob, params, outputs)
+    p = sum(tpl._sizes)
+    theta = np.random.default_rng(8).standard_normal(p)
+    data, _, _ = tpl._data_at(theta)
+    assert tpl._matches(theta, data["A"], data["b"], data["c"])
