@@ -197,3 +197,27 @@ def test_tail_bound_is_tight_for_a_normal_matrix(eps):
     plain = 2.0 * (math.sqrt(n) * (tail - eps) + 2.0 * eps)
     bad = l1._tail(st, np.eye(n), np.eye(n), np.array([2.0]), -np.ones(1), -P)
     assert plain <= bad[0] <= plain * (1 + 1e-12)
+
+
+@pytest.mark.parametrize(
+    ("A", "G", "C", "exact_value", "rtol"),
+    [
+        # int_0^inf |c g| e^{-l s} ds = |c g| / l: the integrand is convex, the trapezoid of its
+        # linear part is below it by about a^2 h^3 / 6 per step, so the second-order remainder
+        # bound (a h)^2 e^{a h} h / 6 is tight to a few parts in 1e8 here
+        (np.array([[-1.0]]), np.array([[1.0]]), np.array([[1.0]]), Fraction(1), 1e-6),
+        (np.array([[-0.5]]), np.array([[0.5]]), np.array([[-2.0]]), Fraction(2), 1e-6),
+        (np.array([[-3.0]]), np.array([[1.0]]), np.array([[1.0]]), Fraction(1, 3), 1e-6),
+        # e^{-s} + e^{-2 s}: int = 3 / 2 (C, G of ones on diag(-1, -2)); a = ||A|| = 2 makes
+        # the remainder bound of the slow mode 4 times its own
+        (np.diag([-1.0, -2.0]), np.ones((2, 1)), np.ones((1, 2)), Fraction(3, 2), 1e-4),
+    ],
+)
+def test_l1_bound_of_decaying_exponentials_is_above_the_closed_form_exactly(
+    A, G, C, exact_value, rtol
+):
+    enc = exact(A[None])
+    d = cm.decay_bounds(enc, search="full")
+    gain = float(cm.l1_gains(enc, G, C, d)[0])
+    assert Fraction(gain) >= exact_value
+    assert gain <= float(exact_value) * (1 + rtol)
