@@ -208,6 +208,8 @@ def test_tail_bound_is_tight_for_a_normal_matrix(eps):
         (np.array([[-1.0]]), np.array([[1.0]]), np.array([[1.0]]), Fraction(1), 1e-6),
         (np.array([[-0.5]]), np.array([[0.5]]), np.array([[-2.0]]), Fraction(2), 1e-6),
         (np.array([[-3.0]]), np.array([[1.0]]), np.array([[1.0]]), Fraction(1, 3), 1e-6),
+        # a slow mode: steps longer than 1 (h**3 > h**-3)
+        (np.array([[-0.001]]), np.array([[1.0]]), np.array([[1.0]]), Fraction(1000), 1e-6),
         # e^{-s} + e^{-2 s}: int = 3 / 2 (C, G of ones on diag(-1, -2)); a = ||A|| = 2 makes
         # the remainder bound of the slow mode 4 times its own
         (np.diag([-1.0, -2.0]), np.ones((2, 1)), np.ones((1, 2)), Fraction(3, 2), 1e-4),
