@@ -223,3 +223,28 @@ def test_l1_bound_of_decaying_exponentials_is_above_the_closed_form_exactly(
     gain = float(cm.l1_gains(enc, G, C, d)[0])
     assert Fraction(gain) >= exact_value
     assert gain <= float(exact_value) * (1 + rtol)
+
+
+def test_step_terms_cover_their_specification():
+    # _step_terms against its formulas, with norms away from 1 (so that no factor can be
+    # dropped or divided by): err_k >= h ||C|| M eps_k ||hull|| ||G|| (the error e_k of Phi_k,
+    # which end-to-end tests cannot see: eps_k is a rounding-level radius) and
+    # rem_k >= ||C Phi_k|| ||G|| a^2 h^3 e^{a h} / 6 with a = ||A||_2
+    l1 = importlib.import_module("qfi_opt.l1_bound")
+    A = np.array([[-1.0, 2.0], [0.0, -3.0]])
+    C, G = 4.0 * np.eye(2), np.array([[2.0, 0.0], [1.0, 2.0]])
+    phi = np.stack([np.eye(2), np.array([[0.5, 0.25], [0.0, 0.75]])])[None]  # (1, 2 steps, 2, 2)
+    cphi = Enclosure(C @ phi, np.full(phi.shape, 1e-9))
+    hull = Enclosure((1.5 * np.eye(2))[None], np.full((1, 2, 2), 0.01))
+    M, h, eps = np.array([2.5]), np.array([0.25]), np.array([[1e-3, 3e-3]])
+    terms = l1._step_terms({"cphi": cphi}, eps, hull, exact(A[None]), C, G, M, h)
+    below = 1 - 1e-12
+    nC, nG, a = (np.linalg.norm(X, 2) for X in (C, G, A))
+    want_err = h[0] * nC * M[0] * eps[0] * 1.5 * nG
+    assert (terms["err"][0] >= want_err * below).all()
+    assert (terms["err"][0] <= want_err * 2).all()  # Frobenius bounds, no more
+    fro = np.linalg.norm(A, "fro")  # the a used (any a >= ||A||_2 is sound)
+    for k in range(2):
+        base = np.linalg.norm(C @ phi[0, k], 2) * nG * h[0] ** 3 / 6
+        low, high = base * a**2 * math.exp(a * h[0]), base * fro**2 * math.exp(fro * h[0])
+        assert low * below <= terms["rem"][0, k] <= high * (1 + 1e-6)
