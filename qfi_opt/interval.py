@@ -44,6 +44,23 @@ _U = 2.0**-53
 _MAX = float(np.finfo(np.float64).max)
 
 
+def _sum_in_order(terms: Array, axis: int) -> Array:
+    """The sum of ``terms`` along ``axis``, added one after another in index order.
+
+    The mean-value radii below take their rounding factor from the error bound of this order:
+    each addition of nonnegative numbers rounds to (a + b)(1 + d) with |d| <= u, so the float
+    sum of n terms is at least (1 - u)^(n - 1) times the exact one. numpy's ``sum`` chooses its
+    order by memory layout (pairwise along a contiguous axis, which loses far less), so the
+    order is fixed here: the bound is then the code's own, and its worst case (every term
+    after the first lost to rounding) can be built and tested.
+    """
+    terms = np.moveaxis(terms, axis, 0)
+    total = np.zeros(terms.shape[1:])
+    for term in terms:
+        total = total + term
+    return total
+
+
 def _out(lo: Array, hi: Array) -> tuple[Array, Array]:
     """[lo, hi] rounded outward. A lower bound of +inf (or an upper one of -inf) is an overflow
     of a finite value (exp(800), 1e200 * 1e200): it becomes the largest float, a true bound."""
@@ -551,7 +568,7 @@ class BoxFunction:
             S = np.maximum(np.abs(j_lo), np.abs(j_hi))
             with np.errstate(invalid="ignore", over="ignore"):
                 terms = np.where(r[:, None, :] > 0, S * r[:, None, :], 0.0)
-                extra = terms.sum(axis=2) * (1.0 + (nv + 2) * 2.0 * _U) + _ABS
+                extra = _sum_in_order(terms, axis=2) * (1.0 + (nv + 2) * 2.0 * _U) + _ABS
             ok = usable[:, None] & np.isfinite(extra)
             with np.errstate(invalid="ignore", over="ignore"):
                 m_lo, m_hi = _out(c_lo - extra, c_hi + extra)
@@ -599,7 +616,8 @@ class BoxFunction:
             S = np.maximum(np.abs(h_lo), np.abs(h_hi)).reshape(K, nv, ns, nnz)
             with np.errstate(invalid="ignore", over="ignore"):
                 terms = np.where(r[:, :, None, None] > 0, S * r[:, :, None, None], 0.0)
-                rho = 0.5 * terms.sum(axis=1).transpose(0, 2, 1) * (1.0 + (nv + 4) * 2.0 * _U)
+                rho = 0.5 * _sum_in_order(terms, axis=1).transpose(0, 2, 1)
+                rho = rho * (1.0 + (nv + 4) * 2.0 * _U)
                 rho = rho + _ABS
                 m_lo, m_hi = _out(jc_lo - rho, jc_hi + rho)
             bad = (h_jumps[:, None, None] | ~np.isfinite(rho)) | np.isnan(m_lo) | np.isnan(m_hi)

@@ -20,7 +20,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from qfi_opt.interval import BoxFunction
+from qfi_opt.interval import BoxFunction, _sum_in_order
 
 
 def _sum_squared(n: int, second: tuple[int, ...]) -> BoxFunction:
@@ -95,3 +95,46 @@ def test_the_near_end_of_a_second_order_slope_is_exact_to_its_margin(nv, R):
     assert F(j_lo) <= F(lo[0, 0]) + F(c0) == 0 < F(hi[0, 0]) + F(c0) <= F(j_hi)
     # second-order tight (the first-order slope [-R, 3 R] would not be)
     assert -1e-13 * R <= j_lo and j_hi <= 2 * R * (1 + 1e-13)
+
+
+# The worst case of the radii's sums: a first term 1 + 4u (the radius factor on a slope of 1)
+# and then terms of exactly u, each a tie that rounds back to the even 1 + 4u, so the float sum
+# loses every term after the first; the factors (1 + (nv + 2) 2u) and (1 + (nv + 4) 2u) must
+# then cover (nv - 1) u and (nv - 2) u. Halved, they do only up to nv ~ 30.
+_T = 2.0**-53 - 2.0**-104  # fl(_T (1 + 4u)) = u exactly
+
+
+def test_the_sum_of_a_radius_loses_every_term_after_a_dominant_first_one():
+    u = 2.0**-53
+    for nv in (2, 15, 40):
+        terms = np.array([[1.0 + 4 * u] + [u] * (nv - 1)])
+        assert _sum_in_order(terms, axis=1)[0] == 1.0 + 4 * u
+        assert F(float(np.float64(_T) * (1.0 + 4 * u))) == F(u)
+
+
+@pytest.mark.parametrize("nv", [15, 40, 60])
+def test_the_mean_value_form_holds_when_its_sum_loses_every_small_term(nv):
+    # f = q0 + T (q1 + ... ) on [-1, 1]^nv: exact range +-(1 + (nv - 1) T); the natural
+    # extension is looser than the mean-value form here, so the form decides the result
+    q = ca.SX.sym("q", nv)
+    bf = BoxFunction(ca.Function("f", [q], [q[0] + _T * ca.sum1(q[1:])]))
+    enc = bf.enclose(-np.ones((1, nv)), np.ones((1, nv)))
+    assert enc.mean_value.all()
+    top = 1 + (nv - 1) * F(_T)
+    lo, hi = F(enc.outputs[0][0][0, 0]), F(enc.outputs[0][1][0, 0])
+    assert lo <= -top and top <= hi
+    assert hi - top <= (2 * (nv + 2) + 16) * F(2.0**-53)  # the factor's width, no more
+
+
+@pytest.mark.parametrize("nv", [15, 40, 60])
+def test_second_order_slopes_hold_when_their_sum_loses_every_small_term(nv):
+    # f = q0 (q1 + T (q2 + ...)): J_0 = g(q) / 2 on boxes centred at 0 (g the bracket), so the
+    # exact slopes at the corners are +-(1 + (nv - 2) T) / 2; the Hessian row is (0, 1, T, ...)
+    q = ca.SX.sym("q", nv)
+    g = q[1] + _T * ca.sum1(q[2:])
+    bf = BoxFunction(ca.Function("f", [q], [q[0] * g]), second=(0,))
+    enc = bf.enclose(-np.ones((1, nv)), np.ones((1, nv)))
+    assert enc.mean_value.all()
+    j_lo, j_hi = enc.jacobian[0]
+    top = (1 + (nv - 2) * F(_T)) / 2
+    assert F(j_lo[0, 0, 0]) <= -top and top <= F(j_hi[0, 0, 0])
