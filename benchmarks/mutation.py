@@ -7,8 +7,9 @@ Two passes per target module (not run in CI: a full run takes hours on 2 cores):
    the target's tests against each mutant (forked, only the tests that reach the mutated
    function). A mutant that no test kills *survives*.
 2. **constants**: mutmut leaves module-level constants alone, so each rounding constant of the
-   target (``U``, ``TINY``, ``_REL``, ``_UP``, ...) is set to 0 and to half its value in turn and
-   the target's tests are run on that copy (one pytest process each).
+   target (``U``, ``TINY``, ``_REL``, ``_UP``, ...) is set to 0, then to 1/2, 1/4, ... of its
+   value (``SHRINKS``) until a test fails, and the target's tests are run on each copy (one
+   pytest process each): how far a constant can shrink before the tests notice.
 
 The work happens in a copy of the repository (``--workdir``, default in the system temp
 folder; kept between runs, so a re-run only redoes what changed). Survivors are printed with
@@ -266,11 +267,15 @@ def describe(work: Path, mutant: str) -> str:
     return "\n".join(["  " + ln for ln in lines])
 
 
-def constant_variants(source: str, const: str) -> list[tuple[str, str]]:
-    """(label, patched source): ``const`` removed and halved.
+#: The shrink factors tried on a rounding constant, in order, until a test fails.
+SHRINKS = (2, 4, 8, 16, 64, 256)
 
-    An inflation factor written ``1.0 + e`` is removed as 1.0 and halved as 1.0 + e / 2; any
-    other constant is removed as 0 and halved as its value / 2 (an integer count: // 2).
+
+def constant_variants(source: str, const: str) -> list[tuple[str, str]]:
+    """(label, patched source): ``const`` removed, then shrunk by each of SHRINKS in turn.
+
+    An inflation factor written ``1.0 + e`` is removed as 1.0 and shrunk as 1.0 + e / k; any
+    other constant is removed as 0 and shrunk as its value / k (an integer count: // k).
     """
     pat = re.compile(rf"^({re.escape(const)}(?:: [^=]+)? = )(.+?)(\s*#.*)?$", re.M)
     m = pat.search(source)
@@ -278,14 +283,12 @@ def constant_variants(source: str, const: str) -> list[tuple[str, str]]:
         raise SystemExit(f"constant {const} not found")
     expr = m.group(2)
     if expr.replace(" ", "").startswith("1.0+"):
-        variants = [
-            ("= 1 (no inflation)", "1.0"),
-            ("inflation halved", f"1.0 + (({expr}) - 1.0) / 2"),
-        ]
+        variants = [("= 1 (no inflation)", "1.0")]
+        variants += [(f"inflation / {k}", f"1.0 + (({expr}) - 1.0) / {k}") for k in SHRINKS]
     elif re.fullmatch(r"\d+", expr):
-        variants = [("= 0", "0"), ("halved", f"({expr}) // 2")]
+        variants = [("= 0", "0")] + [(f"// {k}", f"({expr}) // {k}") for k in SHRINKS]
     else:
-        variants = [("= 0", "0"), ("halved", f"({expr}) / 2")]
+        variants = [("= 0", "0")] + [(f"/ {k}", f"({expr}) / {k}") for k in SHRINKS]
     return [
         (f"{const} {label}", source[: m.start(2)] + new + source[m.end(2) :])
         for label, new in variants
@@ -307,13 +310,15 @@ def run_tests(target: Target, work: Path) -> bool:
 
 
 def run_constants(name: str, target: Target, work: Path) -> list[str]:
-    """Each rounding constant removed and halved; return the variants no test noticed."""
+    """Each rounding constant removed, then shrunk further and further until a test fails (how
+    much room the tests leave it); return the variants no test noticed."""
     survived = []
     for source, const in target.constants:
         path = work / source
         original = path.read_text()
+        removed, *shrunk = constant_variants(original, const)
         try:
-            for label, patched in constant_variants(original, const):
+            for i, (label, patched) in enumerate([removed, *shrunk]):
                 path.write_text(patched)
                 t0 = time.perf_counter()
                 passed = run_tests(target, work)
@@ -321,6 +326,8 @@ def run_constants(name: str, target: Target, work: Path) -> list[str]:
                 print(f"[{name}] {label}: {verdict} ({time.perf_counter() - t0:.0f} s)")
                 if passed:
                     survived.append(label)
+                elif i > 0:
+                    break  # the first shrink that a test notices: smaller ones are not tried
         finally:
             path.write_text(original)
     return survived
