@@ -616,8 +616,11 @@ class BoxFunction:
             S = np.maximum(np.abs(h_lo), np.abs(h_hi)).reshape(K, nv, ns, nnz)
             with np.errstate(invalid="ignore", over="ignore"):
                 terms = np.where(r[:, :, None, None] > 0, S * r[:, :, None, None], 0.0)
-                rho = 0.5 * _sum_in_order(terms, axis=1).transpose(0, 2, 1)
-                rho = rho * (1.0 + (nv + 4) * 2.0 * _U)
+                rho = (
+                    0.5
+                    * _sum_in_order(terms, axis=1).transpose(0, 2, 1)
+                    * (1.0 + (nv + 4) * 2.0 * _U)
+                )
                 rho = rho + _ABS
                 m_lo, m_hi = _out(jc_lo - rho, jc_hi + rho)
             bad = (h_jumps[:, None, None] | ~np.isfinite(rho)) | np.isnan(m_lo) | np.isnan(m_hi)
