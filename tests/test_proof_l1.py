@@ -178,14 +178,15 @@ def test_tail_bound_is_tight_for_a_normal_matrix(eps):
     n, t = 3, 2.0
     tail = math.exp(-t)
     st = l1._State(((tail - eps) * np.eye(n))[None], np.array([eps]), np.zeros(1))
-    for C, G in (
-        (np.eye(n), np.eye(n)),
-        (np.eye(n)[:1], np.eye(n)[:, :2]),
-        (np.eye(n)[:1], np.eye(n)[:, :1]),  # one column: the plain bound is tight too
+    for C, G, g in (
+        (np.eye(n), np.eye(n), 1.0),
+        (np.eye(n)[:1], np.eye(n)[:, :2], 1.0),
+        (np.eye(n)[:1], np.eye(n)[:, :1], 1.0),  # one column: the plain bound is tight too
+        (np.eye(n)[:1], 2.0 * np.eye(n)[:, :1], 2.0),  # ||G|| = 2: the tail is 2 e^-t
     ):
         got = l1._tail(st, C, G, np.ones(1), -np.ones(1), np.eye(n)[None])
-        assert Fraction(float(got[0])) >= Fraction(tail)
-        assert got[0] <= tail * (1 + 1e-12)
+        assert Fraction(float(got[0])) >= Fraction(tail) * Fraction(g)
+        assert got[0] <= g * tail * (1 + 1e-12)
     # beta = -2 halves the tail (the factor 1 / |beta|); M = 2 with P = diag(1, 1, 4) (cond 4):
     # a sound bound, and a P with lambda_min <= 0 gives the plain bound, whose ||Phi G|| is
     # the Frobenius norm (sqrt(n) ||Phi||)
