@@ -187,6 +187,13 @@ def test_tail_bound_is_tight_for_a_normal_matrix(eps):
         got = l1._tail(st, C, G, np.ones(1), -np.ones(1), np.eye(n)[None])
         assert Fraction(float(got[0])) >= Fraction(tail) * Fraction(g)
         assert got[0] <= g * tail * (1 + 1e-12)
+    # P = 4 I (||.||_P = ||.||_2): the tight bound is (2 ||Phi G|| + 2 eps) / 2 = e^-t, below
+    # the plain one for two columns of G (Frobenius norm), so each factor of it is needed
+    got = l1._tail(
+        st, np.eye(n)[:1], np.eye(n)[:, :2], np.ones(1), -np.ones(1), 4 * np.eye(n)[None]
+    )
+    assert Fraction(float(got[0])) >= Fraction(tail)
+    assert got[0] <= tail * (1 + 1e-12)
     # beta = -2 halves the tail (the factor 1 / |beta|); M = 2 with P = diag(1, 1, 4) (cond 4):
     # a sound bound, and a P with lambda_min <= 0 gives the plain bound, whose ||Phi G|| is
     # the Frobenius norm (sqrt(n) ||Phi||)
