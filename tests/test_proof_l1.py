@@ -142,6 +142,9 @@ def test_spectral_norm_upper_is_an_upper_bound_and_tight():
     assert (up >= true).all()
     assert (up <= true * (1 + 1e-6)).all()
     assert (up <= np.linalg.norm(X, "fro", axis=(1, 2)) * (1 + 1e-12)).all()
+    # a stack of one: the spectral bound, not the Frobenius one
+    one = spectral_norm_upper(Enclosure(X[:1], rad[:1]))
+    assert true[0] <= one[0] <= true[0] * (1 + 1e-6)
 
 
 @pytest.mark.parametrize("shape", [(3, 4), (4, 3)])
