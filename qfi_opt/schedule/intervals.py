@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..certify import DecayBounds, ellipsoid_bounds, lyapunov_many, verify_decay
+from ..certify import _UP, DecayBounds, ellipsoid_bounds, lyapunov_many, verify_decay
 from ..plant import MATCH_RTOL
 from ..verify import Enclosure, norm2_upper
 from .enclosure import _bisect, _closed_loop_enclosure, _concat, _enclose, _Pieces, _PlantIntervals
@@ -37,8 +37,8 @@ _PieceResult = tuple[float, float, float, float]
 class IntervalCertificate:
     """What is proven for every frozen v in [lo, hi] with the interpolated gains.
 
-    ``error_gain`` = max M / |beta| of -L(v) Bw(v) over the interval's pieces (the Theorem 1 bound
-    per unit alpha); ``state_gain`` the state bound per unit alpha (on each piece the smaller of
+    ``error_gain`` = max M / |beta| of -L(v) Bw(v) over the interval's pieces, rounded up (the
+    Theorem 1 bound per unit alpha); ``state_gain`` the state bound per unit alpha (on each piece the smaller of
     the cascade and the invariant ellipsoid of (15) verified on the piece's enclosure); ``beta``/``beta0`` the
     worst certified decay rates of -L Bw and A + B K; ``pieces`` how many sub-intervals the proof
     needed. ``matching`` says how B(v) Kw(v) + Bw(v) = 0 is known on the interval: "proven"
@@ -134,12 +134,17 @@ def _ellipsoid_gains(s: _Draft, P: _Pieces, ok: NDArray[np.bool_]) -> Array:
 
 
 def _record(level: _Level, results: dict[int, list[_PieceResult]]) -> None:
-    """Append each verified piece's (beta, beta0, error gain, state gain) to its interval."""
+    """Append each verified piece's (beta, beta0, error gain, state gain) to its interval.
+
+    The gains are rounded up: M / |beta| takes one rounding to nearest, the cascade
+    M0 ||Bw|| (1 + MATCH_RTOL) / |beta0| * eg five more (``nbw`` included), each a relative
+    loss <= u, and ``* _UP`` (1 + 8u, itself rounded) more than covers them.
+    """
     obs, cl, nbw, ell = level.observer, level.closed_loop, level.Bw_norm, level.ellipsoid_gain
     for k in np.flatnonzero(level.ok):
         i = int(level.pieces.seg[k])
-        eg = float(obs.M[k] / abs(obs.beta[k]))
-        sg = min(float(cl.M[k] * nbw[k] / abs(cl.beta[k])) * eg, float(ell[k]))
+        eg = float(obs.M[k] / abs(obs.beta[k])) * _UP
+        sg = min(float(cl.M[k] * nbw[k] / abs(cl.beta[k])) * eg * _UP, float(ell[k]))
         results[i].append((float(obs.beta[k]), float(cl.beta[k]), eg, sg))
 
 

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import lmi
-from ..certify import verify_decay
+from ..certify import _UP, verify_decay
 from ..verify import Enclosure
 from .enclosure import _closed_loop_enclosure, _Pieces, _PlantIntervals, _split_pieces
 from .intervals import IntervalCertificate
@@ -45,7 +45,7 @@ class TimeVaryingCertificate:
 
     Valid for any speed trajectory when ``rate_bound`` is None (rate-corrected or constant
     observer), else for |dv/dt| <= rate_bound. ||z(t)|| <= M e^{beta t} ||z(0)|| +
-    alpha M / |beta| (1 - e^{beta t}); ``bound_gain`` = M / |beta|.
+    alpha M / |beta| (1 - e^{beta t}); ``bound_gain`` = M / |beta| (rounded up).
     """
 
     verified: bool
@@ -58,7 +58,8 @@ class TimeVaryingCertificate:
 
     @property
     def bound_gain(self) -> float:
-        return self.M / abs(self.beta) if self.verified and self.beta < 0 else math.inf
+        """M / |beta| rounded up (the quotient's rounding to nearest covered by ``_UP``)."""
+        return self.M / abs(self.beta) * _UP if self.verified and self.beta < 0 else math.inf
 
     def as_dict(self) -> dict[str, Any]:
         return {
