@@ -97,14 +97,16 @@ def test_an_interval_takes_the_worst_of_its_pieces():
     c = iv._interval_certificate(grid, 1, res, {})
     assert c.verified and (c.lo, c.hi, c.pieces) == (2.0, 4.0, 3)
     assert (c.beta, c.beta0, c.error_gain, c.state_gain) == (-0.5, -0.75, 2.5, 9.0)
-    assert c.reason == ""
+    assert c.reason == "" and c.as_dict()["error_gain"] == 2.5
+    assert set(c.as_dict()) == set(iv.IntervalCertificate.__dataclass_fields__)
     # a piece that failed refuses the interval, whatever the others proved
     c = iv._interval_certificate(grid, 1, res, {1: "why"})
-    assert not c.verified and c.reason == "why"
-    assert math.isinf(c.error_gain) and math.isinf(c.state_gain) and math.isnan(c.beta)
-    c = iv._interval_certificate(grid, 0, [], {})
-    assert not c.verified and c.reason == "not proven" and c.pieces == 0
+    assert c.verified is False and c.reason == "why" and (c.lo, c.hi, c.pieces) == (2.0, 4.0, 3)
     assert math.isinf(c.error_gain) and math.isinf(c.state_gain)
+    assert math.isnan(c.beta) and math.isnan(c.beta0)
+    c = iv._interval_certificate(grid, 0, [], {})
+    assert c.verified is False and c.reason == "not proven" and c.pieces == 0
+    assert math.isinf(c.error_gain) and math.isinf(c.state_gain) and (c.lo, c.hi) == (1.0, 2.0)
 
 
 # --- the intervals of a real schedule ---------------------------------------------------------------
