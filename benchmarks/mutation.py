@@ -137,6 +137,7 @@ TARGETS: dict[str, Target] = {
             "tests/test_proof_schedule_enclosure.py",
             "tests/test_proof_schedule_intervals.py",
             "tests/test_proof_schedule_matching.py",
+            "tests/test_proof_schedule_time_varying.py",
             "tests/test_audit.py",
         ),
         mutants=(
