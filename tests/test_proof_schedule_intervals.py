@@ -10,6 +10,7 @@ interval, and gains that do not stabilize must be refused, with the matrix that 
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import itertools
 import math
@@ -206,3 +207,41 @@ def test_the_time_varying_bound_gain_is_rounded_up_exactly():
         )
         assert math.isinf(refused.bound_gain)
     assert down > 20
+
+
+def test_the_range_is_certified_only_when_every_point_interval_and_car_is(fws):
+    s = schedule(fws, "v", GRID[:3], alpha=0.1, uncertain={"m": (1450.0, 1550.0)}, depth=8)
+    assert s.certified and s.uncertain is not None and s.uncertain.certified
+    pts, ivs = s.points.error_gain, [c.error_gain for c in s.intervals]
+    assert s.interval_error_gain == max(float(pts.max()), *ivs)
+    assert s.interval_state_gain == max(
+        float(s.points.state_gain.max()), *(c.state_gain for c in s.intervals)
+    )
+    # the largest figure taken from the points, then from an interval
+    for big in (True, False):
+        g = 10.0 * max(float(pts.max()), *ivs)
+        if big:
+            e = s.points.error_gain.copy()
+            e[1] = g
+            t = dataclasses.replace(s, points=dataclasses.replace(s.points, error_gain=e))
+        else:
+            c0 = dataclasses.replace(s.intervals[0], error_gain=g, state_gain=g)
+            t = dataclasses.replace(s, intervals=(c0, *s.intervals[1:]))
+            assert t.interval_state_gain == g
+        assert t.certified and t.interval_error_gain == g
+    # one grid point, one interval or the uncertain cars not proven
+    v = s.points.verified.copy()
+    v[-1] = False
+    spoiled = [
+        dataclasses.replace(s, points=dataclasses.replace(s.points, verified=v)),
+        dataclasses.replace(
+            s, intervals=(s.intervals[0], dataclasses.replace(s.intervals[1], verified=False))
+        ),
+    ]
+    for t in spoiled:
+        assert t.certified is False and t.why_not() != ""
+        assert math.isinf(t.interval_error_gain) and math.isinf(t.interval_state_gain)
+    t = dataclasses.replace(s, uncertain=dataclasses.replace(s.uncertain, kw_covered=False))
+    assert t.certified is False and "uncertain cars" in t.why_not()
+    assert t.interval_error_gain == s.interval_error_gain  # the nominal car's figure stands
+    assert dataclasses.replace(s, uncertain=None).certified
