@@ -157,12 +157,14 @@ def _certs(grid: np.ndarray) -> list:
 def test_sampled_matching_withdraws_the_state_bound_and_a_failed_sample_the_interval(
     tmp_path, vanish
 ):
-    # B = [0; 1], Bw = [e(v); 1]: never proven (Bw has a nonzero entry where B's row is 0);
-    # e = 1e-13 sin(..): every sample passes (relative residual below MATCH_RTOL): the stability
-    # proof stays, the state bound goes; e = 0.1 sin(..): samples fail: the interval is refused
+    # B = [0; 1], Bw = [e(v); 1000]: never proven (Bw has a nonzero entry where B's row is 0);
+    # e = 1e-8 sin(..): every sample passes (relative residual ~1e-11 < MATCH_RTOL, not with
+    # MATCH_RTOL / ||Bw||): the stability proof stays, the state bound goes; e = 0.1 sin(..):
+    # samples fail: the interval is refused
     grid = np.array([0.1, 0.4, 0.9])
-    for e, refused in [("1e-13", False), ("0.1", True)]:
-        model = _model(tmp_path, f"e{len(e)}", f"({e}) * ca.sin(3.0 * v) * w[0]", "u[0] + w[0]", 1)
+    for e, refused in [("1e-8", False), ("0.1", True)]:
+        f1 = f"({e}) * ca.sin(3.0 * v) * w[0]"
+        model = _model(tmp_path, f"e{len(e)}", f1, "u[0] + 1000.0 * w[0]", 1)
         pi = _PlantIntervals.build(model, "v")
         out = mm._check_matching_between(pi, model, "v", grid, _certs(grid))
         for c in out:
@@ -179,6 +181,76 @@ def test_sampled_matching_withdraws_the_state_bound_and_a_failed_sample_the_inte
     assert [dataclasses.astuple(c) for c in out] == [
         dataclasses.astuple(dataclasses.replace(c, matching="proven")) for c in _certs(grid)
     ]
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_the_samples_lie_inside_their_interval(tmp_path, side):
+    # Bw = [e(v); 1000] with e = max(0, v - 0.97) (right) or max(0, 0.53 - v) (left):
+    # on [0.5, 1] only the last (first) of the MATCH_SAMPLES samples v = 0.5 + 0.5 (j + 1/2) / 16
+    # sees the mismatch, 0.984375 (0.515625); on [0, 0.5] e is 0 (right: proven) or not (left)
+    e = "ca.fmax(0.0, v - 0.97)" if side == "right" else "ca.fmax(0.0, 0.53 - v)"
+    model = _model(tmp_path, side, f"{e} * w[0]", "u[0] + 1000.0 * w[0]", 1)
+    pi = _PlantIntervals.build(model, "v")
+    grid = np.array([0.0, 0.5, 1.0])
+    first, second = mm._check_matching_between(pi, model, "v", grid, _certs(grid))
+    v = 0.984375 if side == "right" else 0.515625
+    x = v - 0.97 if side == "right" else 0.53 - v
+    assert second.verified is False and second.matching == "sampled"
+    assert f"v = {v:.6g} " in second.reason
+    assert f"= {x / np.hypot(x, 1000.0):.3g}," in second.reason  # the relative residual
+    if side == "right":
+        assert first.verified and first.matching == "proven" and first.state_gain == 5.0
+    else:
+        assert first.verified is False and "v = 0.015625 " in first.reason
+
+
+def _structural(tmp_path, name: str, f1: str, f2: str):
+    return _PlantIntervals.build(_model(tmp_path, name, f1, f2, 1), "v")
+
+
+def test_zero_rows_of_B_are_zero_only_where_they_vanish_on_the_whole_piece(tmp_path):
+    # n = 2 > m = 1: matched only where a row of B is exactly 0 on the piece with the same row
+    # of Bw, and the other row of B nonzero (rank 1). Pieces: [0, 0.1], [-0.1, 0],
+    # [-0.1, 0.1], [0.2, 0.3], [0, 0], [0.5, 0.52]
+    lo = np.array([0.0, -0.1, -0.1, 0.2, 0.0, 0.5])
+    hi = np.array([0.1, 0.0, 0.1, 0.3, 0.0, 0.52])
+
+    def proven(name, f1, f2):
+        out = mm._matching_proven(_structural(tmp_path, name, f1, f2), lo, hi)
+        assert out.dtype == bool
+        return out.tolist()
+
+    # B = [v; 1], Bw = [0; 1]: matched at v = 0 only
+    assert proven("rowv", "v * u[0]", "u[0] + w[0]") == [False] * 4 + [True, False]
+    # B = [0; 1 + v^2], Bw = [0; 1]: matched everywhere (no false refusal)
+    assert proven("zero", "0.0", "(1.0 + v * v) * u[0] + w[0]") == [True] * 6
+    # B = [0; 1 + v^2], Bw = [v; 1]: matched at v = 0 only
+    assert proven("bwv", "v * w[0]", "(1.0 + v * v) * u[0] + w[0]") == [False] * 4 + [True, False]
+    # B = [0; v - 0.25], Bw = [0; 1]: B's row vanishes at 0.25 (no rank there)
+    pr = proven("rank", "0.0", "(v - 0.25) * u[0] + w[0]")
+    assert pr == [True, True, True, False, True, True]
+    # B = [0; v], Bw = [0; v]: both 0 at v = 0 (nothing to match), else Kw = -1
+    assert proven("both", "0.0", "v * u[0] + v * w[0]") == [False, False, False, True, True, True]
+    # a row of B (of Bw) that is 0 at one end only, c(v) = min(max(64 (v - 0.25), 0), 1) in
+    # [0, 1] exactly on [0.2, 0.3]: not a zero row
+    c = "ca.fmin(ca.fmax(64.0 * (v - 0.25), 0.0), 1.0)"
+    assert proven("clipb", f"{c} * u[0]", "(1.0 + v * v) * u[0] + w[0]")[3] is False
+    assert proven("clipw", f"{c} * w[0]", "(1.0 + v * v) * u[0] + w[0]")[3] is False
+
+
+def test_pieces_of_different_zero_patterns_in_one_call(tmp_path):
+    # B = [0; v] on [0, 0] is all zero, elsewhere only row 0 is; Bw = [w0(v); 1 + v] with
+    # w0 = 0 for v <= 0.5, v - 0.5 above: [0.6, 0.7] shares [0.2, 0.3]'s zero pattern but is
+    # not matched; each piece is decided on its own, in any order
+    pi = _structural(
+        tmp_path, "mixed", "ca.fmax(0.0, v - 0.5) * w[0]", "v * u[0] + (1.0 + v) * w[0]"
+    )
+    lo = np.array([0.6, 0.0, 0.2, 0.0, 0.35])
+    hi = np.array([0.7, 0.0, 0.3, 0.1, 0.45])
+    want = [False, False, True, False, True]  # [0, 0]: B = 0 but Bw = [0; 1]
+    for order in ([0, 1, 2, 3, 4], [4, 3, 2, 1, 0], [1, 0, 2, 4, 3]):
+        out = mm._matching_proven(pi, lo[order], hi[order])
+        assert out.tolist() == [want[k] for k in order], order
 
 
 def test_a_grid_point_whose_gain_is_not_matched_loses_its_state_bound(fws_schedule):
