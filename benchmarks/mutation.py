@@ -67,30 +67,58 @@ class Target:
 
 
 _CERTIFY_FUNCTIONS = (
+    # the decay proof and its balanced coordinates
     "verify_decay",
     "_estimate",
     "_balance",
+    "_similar",
     "_unbalance",
+    # the decay search (candidates only: each is proven by verify_decay afterwards)
     "decay_bounds",
     "_decay_bounds",
+    "decay_bound",
     "lyapunov_many",
+    "_abscissa",
     "_search",
+    "_shifted_lyapunov",
+    "_refine",
+    "_lmi_search",
+    "_balancing",
+    # the invariant ellipsoid
     "ellipsoid_Q",
     "ellipsoid_bounds",
+    "_ellipsoid_bounds",
+    # the L1 bounds
     "_inf_norm_upper",
     "_expm_step",
     "l1_gains",
+    "_l1_entrywise",
+    # the certificate
     "certify_arrays",
+    "_tight_gains",
     "_residual_is_zero",
+    "_residual_bounds",
+    "_error_l1",
     "_times",
+    "_checked_alpha",
+    "_state_bounds",
     "certify",
-    "_abscissa",
 )
 _CERTIFY_METHODS = (
     ("DecayBound", "ratio"),
+    ("DecayBound", "envelope"),
+    ("DecayBound", "as_dict"),
+    ("CertificateArrays", "state_gain"),
     ("DecayBounds", "ratio"),
+    ("DecayBounds", "at"),
     ("DecayBounds", "better"),
     ("DecayBounds", "merge"),
+    ("DecayBounds", "single"),
+    ("_DecaySearch", "__init__"),
+    ("_DecaySearch", "__call__"),
+    ("Certificate", "error_envelope"),
+    ("Certificate", "state_envelope"),
+    ("Certificate", "summary"),
 )
 #: How mutmut joins a class and its method in a mutant's name.
 SEP = "\u01c1"
@@ -103,7 +131,7 @@ TARGETS: dict[str, Target] = {
     ),
     "certify": Target(
         ("qfi_opt/certify.py",),
-        ("tests/test_proof_certify.py", "tests/test_proof_lmi.py"),
+        ("tests/test_proof_certify.py", "tests/test_proof_lmi.py", "tests/test_proof_l1.py"),
         mutants=tuple(f"qfi_opt.certify.x_{f}__mutmut_*" for f in _CERTIFY_FUNCTIONS)
         + tuple(f"qfi_opt.certify.x{SEP}{c}{SEP}{m}__mutmut_*" for c, m in _CERTIFY_METHODS),
         constants=(("qfi_opt/certify.py", "_UP"),),
