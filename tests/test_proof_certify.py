@@ -676,3 +676,98 @@ def test_ellipsoid_bounds_without_a_search_or_a_hurwitz_instance_claim_nothing()
         out = cm.ellipsoid_bounds(exact(unstable), n, search=search)
         assert out.gain.tolist() == [math.inf] and np.isnan(out.rate).all()
         assert out.Q.shape == mid.shape
+
+
+# --- the steps of the L1 bound, each attacked directly ------------------------------------------
+def test_inf_norm_upper_covers_the_rounding_of_its_sums_exactly():
+    # rows whose float sums round down: 1 + 2^-53 (|mid| + rad, a tie rounded to even) and
+    # 1 + 3 2^-53 (three such terms added to 1); the bound is >= the exact max row sum of
+    # |mid| + rad for every matrix in the enclosure
+    u = 2.0**-53
+    cases = [
+        (np.array([[[1.0]]]), np.array([[[u]]])),
+        (np.array([[[1.0, u, u, u]] * 4]), np.zeros((1, 4, 4))),
+        (np.array([[[-1.0, 3.0], [0.5, -2.0]]]), np.array([[[u, 1e-3], [0.0, u]]])),
+    ]
+    for mid, rad in cases:
+        up = cm._inf_norm_upper(Enclosure(mid, rad))
+        for k in range(mid.shape[0]):
+            rows = [
+                sum(abs(Fraction(m)) + Fraction(r) for m, r in zip(mr, rr, strict=True))
+                for mr, rr in zip(mid[k].tolist(), rad[k].tolist(), strict=True)
+            ]
+            assert Fraction(float(up[k])) >= max(rows), (mid, rad)
+            assert float(up[k]) <= float(max(rows)) * (1 + 1e-12)
+
+
+@pytest.mark.parametrize("order", [2, 3, 5])
+def test_expm_step_of_a_low_order_encloses_the_exponential_by_its_remainder(order):
+    # with few Taylor terms the remainder bound ||Ah||^{k+1} / (k+1)! / (1 - ||Ah|| / (k+2)) is
+    # what encloses exp(A h) (not the rounding radii); for a positive scalar a h = 1/2 it is
+    # within 1 % of the true remainder sum_{j > k} (a h)^j / j!, so a remainder rounded down, a
+    # term dropped or a hull that misses tau in (0, h] fails
+    from _exact import expm_enclosure
+
+    for A, h in ((np.array([[2.0]]), 0.25), (np.array([[-1.0, 10.0], [0.3, -2.0]]), 0.04)):
+        E, hull = cm._expm_step(exact(A[None]), np.array([h]), order=order)
+        n = A.shape[0]
+        for tau, enc in ((h, E), (0.0, hull), (h / 4, hull), (h / 2, hull), (h, hull)):
+            X = [[Fraction(v) * Fraction(tau) for v in row] for row in A.tolist()]
+            S, R = expm_enclosure(X)
+            mid, rad = frac(enc.mid[0]), frac(enc.rad[0])
+            for i in range(n):
+                for j in range(n):
+                    assert mid[i][j] - rad[i][j] <= S[i][j] - R, (order, tau, i, j)
+                    assert S[i][j] + R <= mid[i][j] + rad[i][j], (order, tau, i, j)
+        # and the enclosure is tight: its radius is the remainder bound, to 2 %
+        nrm = Fraction(float(cm._inf_norm_upper(exact(A[None] * h))[0]))
+        fact = math.factorial(order + 1)
+        rem = nrm ** (order + 1) / fact / (1 - nrm / (order + 2))
+        assert float(E.rad[0].max()) <= float(rem) * 1.02 + 1e-15, order
+
+
+def test_l1_bound_by_interval_powers_covers_its_riemann_sum_and_its_tail():
+    # the scalar loop z' = -l z + d: exp(A [kh, (k+1)h]) has its largest value e^{-l k h} at the
+    # left end, so the entrywise bound is at least the upper Riemann sum h sum_k e^{-l k h} over
+    # [0, T] plus the tail M / |beta| e^{-l T} (T = steps h; the tail is 1e-4 of the whole, far
+    # above the rounding); both computed here to 40 digits
+    import mpmath
+
+    mpmath.mp.dps = 40
+    for lam in (0.25, 4.0):
+        enc = exact(np.array([[[-lam]]]))
+        d = cm.decay_bounds(enc, search="none")
+        gain = float(cm.l1_gains(enc, np.eye(1), np.eye(1), d, method="entrywise")[0])
+        dec = cm.verify_decay(enc, d.P)
+        M, beta = float(dec.M[0]), float(dec.beta[0])
+        T = math.log(1e4 * M) / abs(beta)
+        steps = max(cm.L1_STEPS, math.ceil(2.0 * float(cm._inf_norm_upper(enc)[0]) * T))
+        h = mpmath.mpf(T / steps)
+        q = mpmath.exp(-lam * h)
+        riemann = h * (1 - q**steps) / (1 - q)
+        tail = mpmath.mpf(M) / abs(mpmath.mpf(beta)) * q**steps
+        assert mpmath.mpf(gain) >= riemann + tail, lam
+        # above it by the hull's second-order term (l h)^2 / 2 on each step, at most
+        assert gain <= float(riemann + tail) * (1 + float(lam * h) ** 2), lam
+        # the Lyapunov-norm bound (the default) obeys the integral's closed form as well
+        assert Fraction(float(cm.l1_gains(enc, np.eye(1), np.eye(1), d)[0])) >= 1 / Fraction(lam)
+
+
+def test_a_badly_scaled_enclosure_with_unstable_members_is_refused_in_both_coordinates():
+    # "scaled" (a Jordan block in units diag(1e6, 1e-6)) with diagonal entries in [-3, 1]: its
+    # midpoint is Hurwitz, so the refused bound is retried in balanced coordinates, where it is
+    # refused again (the member with diagonal 1 is unstable); the balanced bound mapped back
+    # claims nothing: M = inf, margin = -inf, as float arrays (DecayBounds' types)
+    F = MATRICES["scaled"]
+    rad = np.diag([2.0, 2.0])[None]
+    enc = Enclosure(F[None], rad)
+    out = cm.decay_bounds(enc)
+    assert not out.verified[0] and out.M[0] == math.inf and out.ratio[0] == math.inf
+    Fb, d = cm._balance(enc)
+    assert (d != 1.0).any()
+    sub = cm._decay_bounds(Fb, "full")
+    assert not sub.verified.any()
+    back = cm._unbalance(sub, d)
+    assert not back.verified[0]
+    assert back.M.dtype == np.float64 and back.M[0] == math.inf
+    assert back.margin.dtype == np.float64 and back.margin[0] == -math.inf
