@@ -771,3 +771,18 @@ def test_a_badly_scaled_enclosure_with_unstable_members_is_refused_in_both_coord
     assert not back.verified[0]
     assert back.M.dtype == np.float64 and back.M[0] == math.inf
     assert back.margin.dtype == np.float64 and back.margin[0] == -math.inf
+
+
+def test_l1_entrywise_sum_and_tail_against_exact_arithmetic():
+    # exp(A h) = I / 2 and its hull over [0, h] = I, exactly (no radius): C exp(A k h) G =
+    # 6 / 2^k, so the upper Riemann sum is h sum_k 6 / 2^k, and the tail ||C|| M / |beta|
+    # ||exp(A T) G|| = 2 M / |beta| 5 / 2^steps; the bound is at least their sum, exactly, and
+    # above it by its rounding only (M, beta chosen apart from 1 so that each factor counts)
+    E, hull = exact((np.eye(2) / 2)[None]), exact(np.eye(2)[None])
+    C, G = np.array([[2.0, 0.0]]), np.array([[3.0], [4.0]])
+    M, beta, h, steps = 4.0, -0.5, 0.25, 12
+    out = cm._l1_entrywise(E, hull, C, G, np.array([M]), np.array([beta]), np.array([h]), steps)
+    riemann = sum(Fraction(h) * 6 / Fraction(2) ** k for k in range(steps))
+    tail = 2 * Fraction(M) / abs(Fraction(beta)) * 5 / Fraction(2) ** steps
+    assert Fraction(float(out[0])) >= riemann + tail
+    assert float(out[0]) <= float(riemann + tail) * (1 + 1e-9)
