@@ -786,3 +786,73 @@ def test_l1_entrywise_sum_and_tail_against_exact_arithmetic():
     tail = 2 * Fraction(M) / abs(Fraction(beta)) * 5 / Fraction(2) ** steps
     assert Fraction(float(out[0])) >= riemann + tail
     assert float(out[0]) <= float(riemann + tail) * (1 + 1e-9)
+
+
+def test_the_l1_bounds_of_example_5_1_against_their_closed_forms():
+    # scalar x and e: e' = l2 e - dw/dt, x' = l1 x + b Kw e (l1 = a + b K, l2 = -L Bw, exact
+    # for the float gains), so int |e-response| = 1 / |l2| and the state's impulse response
+    # b Kw (e^{l1 s} - e^{l2 s}) / (l1 - l2) has one sign: int = |b Kw| / (l1 l2), exactly.
+    # The L1 bounds (operator norm and direction-wise; one channel) are at least alpha times
+    # these and above them by the Riemann sum's excess only
+    d = DESIGNS["example 5.1"]
+    alpha = 0.7
+    c = certify(d, alpha=alpha, tight=True)
+    AK, BKw, F, _ = _loop(d)
+    l1, l2, bkw = AK[0][0], F[0][0], BKw[0][0]
+    assert l1 < 0 and l2 < 0 and bkw != 0
+    a = Fraction(alpha)
+    err, state = a / abs(l2), a * abs(bkw) / (l1 * l2)
+    assert c.error_bound_l1 is not None and Fraction(c.error_bound_l1) >= err
+    assert c.error_bound_l1 <= float(err) * (1 + L1_RTOL)
+    for key in ("l1", "l1_direction"):
+        assert Fraction(c.state_bounds[key]) >= state, key
+        assert c.state_bounds[key] <= float(state) * (1 + L1_RTOL), key
+
+
+def _direction_l1(F: np.ndarray, c: np.ndarray, points: int = 8001) -> float:
+    """int_0^inf ||exp(F' s) c|| ds by the trapezoid rule over [0, 60 / |abscissa|] (scipy's
+    expm), shrunk by 1e-3 for the quadrature error: a lower bound of every valid L1 bound of the
+    error (eq. (5): e' = F e - dw/dt, so the response to dw/dt in direction c is exp(F s) c)."""
+    s_max = 60.0 / -np.linalg.eigvals(F).real.max()
+    ds = s_max / (points - 1)
+    step = scipy.linalg.expm(F.T * ds)
+    x, vals = c.copy(), np.empty(points)
+    for k in range(points):
+        vals[k] = np.linalg.norm(x)
+        x = step @ x
+    return float(np.trapezoid(vals, dx=ds)) * (1 - 1e-3)
+
+
+def test_the_error_l1_bound_of_two_channels_covers_each_direction():
+    # nw = 2: the direction-wise refinement is computed too (and noted when it is the smaller);
+    # either way alpha int ||exp(F' s) c|| ds <= the error bound for each unit c
+    d = DESIGNS["nonnormal L"]
+    alpha = 0.7
+    c = certify(d, alpha=alpha, tight=True)
+    F = np.asarray(d.observer_matrix, dtype=float)
+    assert c.error_bound_l1 is not None and c.error_bound_l1 < c.error_bound
+    for v in (np.array([1.0, 0.0]), np.array([0.0, 1.0]), np.array([0.6, -0.8])):
+        assert c.error_bound_l1 >= alpha * _direction_l1(F, v), v
+    # the smaller of the two gains is used, rounded up, and a note names the direction-wise one
+    # (with the operator-norm figure) exactly when it is the smaller
+    arr = cm.certify_arrays(
+        d.plant.A[None], d.plant.B[None], d.plant.Bw[None], d.K[None], d.Kw[None], d.L[None]
+    )
+    for l1, by_dir in ((2.0, 1.5), (1.5, 2.0), (1.5, math.inf), (math.inf, math.inf)):
+        notes: list[str] = []
+        got = cm._error_l1(
+            dataclasses.replace(
+                arr, error_l1_gain=np.array([l1]), error_dir_gain=np.array([by_dir])
+            ),
+            alpha,
+            notes,
+        )
+        if math.isfinite(min(l1, by_dir)):
+            assert Fraction(got) >= Fraction(alpha) * Fraction(min(l1, by_dir)), (l1, by_dir)
+            assert got <= alpha * min(l1, by_dir) * (1 + 1e-15)
+        else:
+            assert got == math.inf
+        assert len(notes) == (by_dir < l1), (l1, by_dir, notes)
+        if notes:
+            assert notes[0].startswith("error_bound_l1 is the direction-wise L1 bound")
+            assert float(notes[0].rsplit(" ", 1)[1]) >= alpha * l1
