@@ -679,7 +679,8 @@ def _expm_step(A: Enclosure, h: Array, order: int = 18) -> tuple[Enclosure, Encl
     """Enclosures of exp(A h) and of exp(A tau) for every tau in [0, h] (stacks, h per matrix).
 
     Taylor series to ``order`` with the remainder bound ||Ah||^{k+1} / (k+1)! / (1 - ||Ah|| / (k+2))
-    on every entry (||.|| the infinity norm; needs ||A h|| <= 1/2, which the caller ensures).
+    on every entry (||.|| the infinity norm; the caller keeps ||A h|| <= 1/2, and where
+    ||A h|| >= k + 2, for which the bound does not hold, the enclosures are unbounded).
     """
     N, n, _ = A.mid.shape
     Ah = A.scale(h)
@@ -693,7 +694,9 @@ def _expm_step(A: Enclosure, h: Array, order: int = 18) -> tuple[Enclosure, Encl
         # tau^j / h^j ranges over [0, 1]: term * [0, 1] = term/2 +- |term|/2
         half = np.abs(term.mid) * 0.5 + term.rad
         hull = hull + Enclosure(0.5 * term.mid, half)
-    rem = nrm ** (order + 1) / math.factorial(order + 1) / (1.0 - nrm / (order + 2)) * 1.01 + 1e-300
+    with np.errstate(all="ignore"):
+        rem = nrm ** (order + 1) / math.factorial(order + 1) / (1.0 - nrm / (order + 2)) * 1.01
+    rem = np.where(nrm < order + 2, rem + 1e-300, np.inf)
     widen = rem[:, None, None] * np.ones((1, n, n))
     return Enclosure(full.mid, full.rad + widen), Enclosure(hull.mid, hull.rad + widen)
 

@@ -856,3 +856,33 @@ def test_the_error_l1_bound_of_two_channels_covers_each_direction():
         if notes:
             assert notes[0].startswith("error_bound_l1 is the direction-wise L1 bound")
             assert float(notes[0].rsplit(" ", 1)[1]) >= alpha * l1
+
+
+def test_expm_step_beyond_its_remainder_bound_encloses_nothing():
+    # the remainder bound ||Ah||^{k+1} / (k+1)! / (1 - ||Ah|| / (k+2)) holds for ||Ah|| < k + 2
+    # only (beyond it, it is negative: an "enclosure" with a negative radius, excluding exp(A h));
+    # there both enclosures are unbounded, whatever the caller passes
+    A = np.array([[-4000.0, 0.0], [0.0, -1.0]])
+    for h, order in ((0.006, 18), (0.0011, 2), (0.001, 2)):  # ||A h||: 24, 4.4, 4 (= k + 2)
+        E, hull = cm._expm_step(exact(A[None]), np.array([h]), order=order)
+        assert (E.rad == math.inf).all() and (hull.rad == math.inf).all(), (h, order)
+    E, hull = cm._expm_step(exact(A[None]), np.array([0.00099]), order=2)  # 3.96 < 4
+    assert np.isfinite(E.rad).all() and (E.rad > 0).all()
+
+
+def test_a_stiff_loop_gets_enough_steps_or_no_entrywise_bound():
+    # A = diag(-1, -k): int ||exp(A s)|| ds = int e^{-s} ds = 1. The entrywise bound needs
+    # 2 ||A|| T steps to keep ||A h|| <= 1/2 (T = ln(1e4 M) / |beta| ~ 9.2): k = 300 takes
+    # ~5500 steps (more than the default 1500) and is then tight; k = 4000 would need more
+    # than L1_MAX_STEPS and gets no entrywise bound; the default (Lyapunov-norm) bound is
+    # finite and sound for both
+    for k, entrywise_finite in ((300.0, True), (4000.0, False)):
+        enc = exact(np.diag([-1.0, -k])[None])
+        d = cm.decay_bounds(enc)
+        got = float(cm.l1_gains(enc, np.eye(2), np.eye(2), d, method="entrywise")[0])
+        if entrywise_finite:
+            assert 1.0 <= got <= 1.0 + L1_RTOL, k
+        else:
+            assert got == math.inf, k
+        lyap = float(cm.l1_gains(enc, np.eye(2), np.eye(2), d)[0])
+        assert 1.0 <= lyap <= 1.0 + L1_RTOL, k
