@@ -1,0 +1,81 @@
+"""The last upward roundings of the L1 bounds (qfi_opt.l1_bound's ``_UP``), where they decide.
+
+Every norm and eigenvalue bound that enters l1_bound is itself an upper bound with a few ulps
+of room (verify's gamma factors), and that room hides a final product rounded down. Here the
+bounds the proof step receives are the exact values (monkeypatched in l1_bound's namespace:
+the step's own arithmetic is what is tested), on inputs whose float operations round down
+(1/3, sqrt(3)), so each step's result must still be at least the exact quantity, checked in
+Fractions.
+"""
+
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+import qfi_opt.l1_bound as l1
+from qfi_opt.verify import exact
+
+
+@pytest.fixture
+def exact_bounds(monkeypatch):
+    """Norm and eigenvalue bounds of l1_bound replaced by exact ones on 1 x 1 inputs and on the
+    Gram matrix [[2, 1], [1, 2]] (lambda_max 3); anything else goes to the proven functions."""
+    upper, lower, norm2 = l1.max_eig_upper, l1.min_eig_lower, l1.norm2_upper
+
+    def one(S):
+        # 1 x 1 products of exact floats (x * 1): the midpoint is the exact value (the radius
+        # is the product's rounding allowance, zero in fact)
+        mid = np.asarray(S.mid if hasattr(S, "mid") else S)
+        return mid.shape[-2:] == (1, 1)
+
+    def max_eig(S):
+        mid = np.asarray(S.mid if hasattr(S, "mid") else S)
+        if np.array_equal(mid, [[2.0, 1.0], [1.0, 2.0]]):
+            return np.array(3.0)
+        return np.abs(mid[..., 0, 0]) if one(S) else upper(S)
+
+    monkeypatch.setattr(l1, "max_eig_upper", max_eig)
+    monkeypatch.setattr(l1, "min_eig_lower", lambda S: np.abs(S[..., 0, 0]) if one(S) else lower(S))
+    monkeypatch.setattr(
+        l1, "norm2_upper", lambda X: np.abs(X.mid[..., 0, 0]) if one(X) else norm2(X)
+    )
+    monkeypatch.setattr(l1, "_norm", lambda X: float(abs(np.asarray(X)[0, 0])))
+
+
+def test_the_spectral_bound_covers_a_square_root_rounded_down(exact_bounds):
+    # Y = [[1, 0], [1, 1], [0, 1]]: Y'Y = [[2, 1], [1, 2]], ||Y||_2 = sqrt(3) exactly, and the
+    # float sqrt(3) is below it; the Frobenius bound (2) is looser, so the spectral one decides
+    Y = np.array([[1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    assert Fraction(math.sqrt(3.0)) ** 2 < 3
+    got = float(l1.spectral_norm_upper(exact(Y)))
+    assert Fraction(got) ** 2 >= 3
+    assert got < 2.0  # the spectral bound, not the Frobenius one
+    assert got <= math.sqrt(3.0) * (1 + 1e-14)
+
+
+@pytest.mark.parametrize("x", [1.0, 0.75, 2.0**-20])
+def test_the_plain_tail_covers_its_products_rounded_down(exact_bounds, x):
+    # a = -3, C = G = 1, M = 1, P = 1, exp(A t) = x exactly (eps = 0): the tail
+    # int_t^inf e^{-3 s} ds = x / 3, and the plain bound C M / |beta| ||Phi G|| is that value;
+    # fl(1 / 3) is below 1/3, so its two upward roundings are what keep the bound above it
+    st = l1._State(np.array([[[x]]]), np.zeros(1), np.zeros(1))
+    one = np.ones((1, 1))
+    got = l1._tail(st, one, one, np.ones(1), np.array([-3.0]), np.ones((1, 1, 1)))
+    assert Fraction(float(got[0])) >= Fraction(x) / 3
+    assert float(got[0]) <= x / 3 * (1 + 1e-14)
+
+
+@pytest.mark.parametrize("x", [1.0, 0.75, 2.0**-20])
+def test_the_tight_tail_covers_its_products_rounded_down(exact_bounds, x):
+    # as above with M = 2 (a valid, loose envelope constant): the plain bound doubles, and the
+    # bound in the norm of P, C sqrt(lambda_max(G'Phi'P Phi G)) / sqrt(lambda_min(P)) / |beta|
+    # = x / 3, decides
+    st = l1._State(np.array([[[x]]]), np.zeros(1), np.zeros(1))
+    one = np.ones((1, 1))
+    got = l1._tail(st, one, one, np.array([2.0]), np.array([-3.0]), np.ones((1, 1, 1)))
+    assert Fraction(float(got[0])) >= Fraction(x) / 3
+    assert float(got[0]) <= x / 3 * (1 + 1e-14)
