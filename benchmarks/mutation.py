@@ -231,7 +231,8 @@ TARGETS: dict[str, Target] = {
     ),
     "l1_bound": Target(
         ("qfi_opt/l1_bound.py",),
-        ("tests/test_proof_l1.py",),
+        ("tests/test_proof_l1.py", "tests/test_proof_l1_rounding.py"),
+        constants=(("qfi_opt/l1_bound.py", "_UP"),),
     ),
     "direction_bound": Target(
         ("qfi_opt/direction_bound.py",),
