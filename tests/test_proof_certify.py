@@ -886,3 +886,36 @@ def test_a_stiff_loop_gets_enough_steps_or_no_entrywise_bound():
             assert got == math.inf, k
         lyap = float(cm.l1_gains(enc, np.eye(2), np.eye(2), d)[0])
         assert 1.0 <= lyap <= 1.0 + L1_RTOL, k
+
+
+def bounds_of(enc: Enclosure) -> tuple[list[list[Fraction]], list[list[Fraction]]]:
+    """mid -+ rad of the first matrix of an enclosure, exactly."""
+    m, r = frac(enc.mid[0]), frac(enc.rad[0])
+    return add(m, neg(r)), add(m, r)
+
+
+def test_expm_step_encloses_the_exponential_of_every_member_of_an_enclosure():
+    # A = mid +- rad: the enclosures hold exp(X h) and exp(X tau), tau in [0, h], for every X in
+    # it; checked exactly at the vertices (each entry of exp(X tau) is monotone in X here: X >= 0
+    # entrywise, so the vertices are the extremes), a radius of the terms dropped or subtracted
+    # in the hull leaves the upper vertex out
+    from _exact import expm_enclosure
+
+    mid = np.array([[1.0, 0.5], [0.25, 2.0]])
+    rad = np.array([[0.1, 0.05], [0.0, 0.2]])
+    h = 0.15  # ||(mid + rad) h||_inf = 0.3675 <= 1/2
+    E, hull = cm._expm_step(Enclosure(mid[None], rad[None]), np.array([h]))
+    lo_e, hi_e = bounds_of(E)
+    lo_h, hi_h = bounds_of(hull)
+    for sign in (-1, 1):
+        X = add(frac(mid), scale(frac(rad), Fraction(sign)))
+        for tau, lo, hi in (
+            (h, lo_e, hi_e),
+            (0.0, lo_h, hi_h),
+            (h / 2, lo_h, hi_h),
+            (h, lo_h, hi_h),
+        ):
+            S, R = expm_enclosure([[v * Fraction(tau) for v in row] for row in X])
+            for i in range(2):
+                for j in range(2):
+                    assert lo[i][j] <= S[i][j] - R and S[i][j] + R <= hi[i][j], (sign, tau, i, j)
