@@ -734,7 +734,7 @@ def test_l1_bound_by_interval_powers_covers_its_riemann_sum_and_its_tail():
     import mpmath
 
     mpmath.mp.dps = 40
-    for lam in (0.25, 4.0):
+    for lam in (0.25, 4.0, 20.0):  # 20: a horizon T = ln(1e4 M) / |beta| below 1
         enc = exact(np.array([[[-lam]]]))
         d = cm.decay_bounds(enc, search="none")
         gain = float(cm.l1_gains(enc, np.eye(1), np.eye(1), d, method="entrywise")[0])
@@ -750,7 +750,8 @@ def test_l1_bound_by_interval_powers_covers_its_riemann_sum_and_its_tail():
         # above it by the hull's second-order term (l h)^2 / 2 on each step, at most
         assert gain <= float(riemann + tail) * (1 + float(lam * h) ** 2), lam
         # the Lyapunov-norm bound (the default) obeys the integral's closed form as well
-        assert Fraction(float(cm.l1_gains(enc, np.eye(1), np.eye(1), d)[0])) >= 1 / Fraction(lam)
+        lyap = float(cm.l1_gains(enc, np.eye(1), np.eye(1), d)[0])
+        assert math.isfinite(lyap) and Fraction(lyap) >= 1 / Fraction(lam), lam
 
 
 def test_a_badly_scaled_enclosure_with_unstable_members_is_refused_in_both_coordinates():
