@@ -920,3 +920,16 @@ def test_expm_step_encloses_the_exponential_of_every_member_of_an_enclosure():
             for i in range(2):
                 for j in range(2):
                     assert lo[i][j] <= S[i][j] - R and S[i][j] + R <= hi[i][j], (sign, tau, i, j)
+
+
+def test_the_rounding_residual_note_says_why_and_names_w_max():
+    # the 4WS: Bw = -B Kw has an exact solution Kw (exact_matching), its float Kw only rounds;
+    # "random": Bw = B X in floats, so Bw is in range(B) only to rounding
+    for name, why in (
+        ("4ws v=30", "an exact Kw exists"),
+        ("random", "Bw is in the range of B only to rounding"),
+    ):
+        c = certify(DESIGNS[name], alpha=1.0, ellipsoid=False)
+        assert c.residual_gain > 0, name
+        (note,) = [n for n in c.notes if "B Kw + Bw = 0 only to rounding" in n]
+        assert note.endswith(f"({why}; give {cm.option('w_max')} to include it)"), (name, note)
