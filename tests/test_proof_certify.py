@@ -734,7 +734,7 @@ def test_l1_bound_by_interval_powers_covers_its_riemann_sum_and_its_tail():
     import mpmath
 
     mpmath.mp.dps = 40
-    for lam in (0.25, 4.0):
+    for lam in (0.25, 4.0, 20.0):  # 20: a horizon T = ln(1e4 M) / |beta| below 1
         enc = exact(np.array([[[-lam]]]))
         d = cm.decay_bounds(enc, search="none")
         gain = float(cm.l1_gains(enc, np.eye(1), np.eye(1), d, method="entrywise")[0])
@@ -750,7 +750,8 @@ def test_l1_bound_by_interval_powers_covers_its_riemann_sum_and_its_tail():
         # above it by the hull's second-order term (l h)^2 / 2 on each step, at most
         assert gain <= float(riemann + tail) * (1 + float(lam * h) ** 2), lam
         # the Lyapunov-norm bound (the default) obeys the integral's closed form as well
-        assert Fraction(float(cm.l1_gains(enc, np.eye(1), np.eye(1), d)[0])) >= 1 / Fraction(lam)
+        lyap = float(cm.l1_gains(enc, np.eye(1), np.eye(1), d)[0])
+        assert math.isfinite(lyap) and Fraction(lyap) >= 1 / Fraction(lam), lam
 
 
 def test_a_badly_scaled_enclosure_with_unstable_members_is_refused_in_both_coordinates():
@@ -886,3 +887,49 @@ def test_a_stiff_loop_gets_enough_steps_or_no_entrywise_bound():
             assert got == math.inf, k
         lyap = float(cm.l1_gains(enc, np.eye(2), np.eye(2), d)[0])
         assert 1.0 <= lyap <= 1.0 + L1_RTOL, k
+
+
+def bounds_of(enc: Enclosure) -> tuple[list[list[Fraction]], list[list[Fraction]]]:
+    """mid -+ rad of the first matrix of an enclosure, exactly."""
+    m, r = frac(enc.mid[0]), frac(enc.rad[0])
+    return add(m, neg(r)), add(m, r)
+
+
+def test_expm_step_encloses_the_exponential_of_every_member_of_an_enclosure():
+    # A = mid +- rad: the enclosures hold exp(X h) and exp(X tau), tau in [0, h], for every X in
+    # it; checked exactly at the vertices (each entry of exp(X tau) is monotone in X here: X >= 0
+    # entrywise, so the vertices are the extremes), a radius of the terms dropped or subtracted
+    # in the hull leaves the upper vertex out
+    from _exact import expm_enclosure
+
+    mid = np.array([[1.0, 0.5], [0.25, 2.0]])
+    rad = np.array([[0.1, 0.05], [0.0, 0.2]])
+    h = 0.15  # ||(mid + rad) h||_inf = 0.3675 <= 1/2
+    E, hull = cm._expm_step(Enclosure(mid[None], rad[None]), np.array([h]))
+    lo_e, hi_e = bounds_of(E)
+    lo_h, hi_h = bounds_of(hull)
+    for sign in (-1, 1):
+        X = add(frac(mid), scale(frac(rad), Fraction(sign)))
+        for tau, lo, hi in (
+            (h, lo_e, hi_e),
+            (0.0, lo_h, hi_h),
+            (h / 2, lo_h, hi_h),
+            (h, lo_h, hi_h),
+        ):
+            S, R = expm_enclosure([[v * Fraction(tau) for v in row] for row in X])
+            for i in range(2):
+                for j in range(2):
+                    assert lo[i][j] <= S[i][j] - R and S[i][j] + R <= hi[i][j], (sign, tau, i, j)
+
+
+def test_the_rounding_residual_note_says_why_and_names_w_max():
+    # the 4WS: Bw = -B Kw has an exact solution Kw (exact_matching), its float Kw only rounds;
+    # "random": Bw = B X in floats, so Bw is in range(B) only to rounding
+    for name, why in (
+        ("4ws v=30", "an exact Kw exists"),
+        ("random", "Bw is in the range of B only to rounding"),
+    ):
+        c = certify(DESIGNS[name], alpha=1.0, ellipsoid=False)
+        assert c.residual_gain > 0, name
+        (note,) = [n for n in c.notes if "B Kw + Bw = 0 only to rounding" in n]
+        assert note.endswith(f"({why}; give {cm.option('w_max')} to include it)"), (name, note)
