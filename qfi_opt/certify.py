@@ -38,6 +38,7 @@ from .lyapunov import solve_lyapunov
 from .verify import (
     TINY,
     Enclosure,
+    U,
     exact,
     is_positive_definite,
     max_eig_upper,
@@ -785,7 +786,10 @@ def _l1_entrywise(
         total = total + h * norm2_upper(CG @ P @ hull @ Gx)
         P = P @ E
     tail = norm2_upper(CG) * M / np.abs(beta) * norm2_upper(P @ Gx)
-    res = (total + tail) * (1 + 1e-12)
+    # the float sum of `steps` terms (each h * bound, one product) and the tail's three products
+    # lose at most (steps + 5) u together (nonnegative terms, each addition <= u), covered
+    # twice over
+    res = (total + tail) * (1.0 + (steps + 8) * 2.0 * U)
     return np.where(np.isfinite(res), res, np.inf)
 
 

@@ -933,3 +933,19 @@ def test_the_rounding_residual_note_says_why_and_names_w_max():
         assert c.residual_gain > 0, name
         (note,) = [n for n in c.notes if "B Kw + Bw = 0 only to rounding" in n]
         assert note.endswith(f"({why}; give {cm.option('w_max')} to include it)"), (name, note)
+
+
+def test_l1_entrywise_covers_a_sum_that_loses_every_term_after_the_first(monkeypatch):
+    # the Riemann sum of steps terms h ||C exp(A k h) hull G||: with norm bounds 1, then u (each
+    # a tie that rounds back to the even 1.0), the float sum loses every term after the first,
+    # (steps - 1) u in all; at L1_MAX_STEPS steps that is above a fixed 1e-12 allowance, so the
+    # allowance must grow with the number of steps (the norms are given: only the sum is tested)
+    cm = importlib.import_module("qfi_opt.certify")
+    u, steps = 2.0**-53, cm.L1_MAX_STEPS
+    calls = iter([1.0] + [u] * (steps - 1) + [1.0, 0.0])  # the steps, then ||C|| and ||P G||
+    monkeypatch.setattr(cm, "norm2_upper", lambda X: np.array([next(calls)]))
+    E = exact(np.full((1, 1, 1), 0.5))
+    one = np.ones((1, 1))
+    got = cm._l1_entrywise(E, E, one, one, np.ones(1), -np.ones(1), np.ones(1), steps)
+    assert Fraction(float(got[0])) >= 1 + (steps - 1) * Fraction(u)
+    assert float(got[0]) <= 1 + 1e-10
