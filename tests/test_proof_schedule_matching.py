@@ -257,10 +257,12 @@ def test_a_grid_point_whose_gain_is_not_matched_loses_its_state_bound(fws_schedu
     s = fws_schedule
     Kw = s.Kw.copy()
     Kw[2] *= 1.0 + 1e-12  # a genuine mismatch ~1e-12 ||Bw||: below MATCH_RTOL, above rounding
-    pts, bad = mm.withdraw_unmatched_points(s.points, s.B, Kw, s.Bw)
+    N = s.grid.size  # with L1 state bounds (schedules leave them inf), to see them withdrawn
+    given = dataclasses.replace(s.points, state_l1_gain=np.ones(N), state_dir_gain=np.full(N, 2.0))
+    pts, bad = mm.withdraw_unmatched_points(given, s.B, Kw, s.Bw)
     assert bad.tolist() == [k == 2 for k in range(s.grid.size)]
     for name in ("cascade_gain", "state_l1_gain", "state_dir_gain"):
-        got, old = getattr(pts, name), getattr(s.points, name)
+        got, old = getattr(pts, name), getattr(given, name)
         assert math.isinf(got[2]) and np.array_equal(np.delete(got, 2), np.delete(old, 2)), name
     assert math.isinf(pts.ellipsoid.gain[2])
     assert np.array_equal(np.delete(pts.ellipsoid.gain, 2), np.delete(s.points.ellipsoid.gain, 2))
