@@ -221,14 +221,17 @@ def test_the_range_is_certified_only_when_every_point_interval_and_car_is(fws):
     for big in (True, False):
         g = 10.0 * max(float(pts.max()), *ivs)
         if big:
-            e = s.points.error_gain.copy()
-            e[1] = g
-            t = dataclasses.replace(s, points=dataclasses.replace(s.points, error_gain=e))
+            e, c, ell = (x.copy() for x in (pts, s.points.cascade_gain, s.points.ellipsoid.gain))
+            e[1] = c[1] = ell[1] = g
+            ellipsoid = dataclasses.replace(s.points.ellipsoid, gain=ell)
+            points = dataclasses.replace(
+                s.points, error_gain=e, cascade_gain=c, ellipsoid=ellipsoid
+            )
+            t = dataclasses.replace(s, points=points)
         else:
             c0 = dataclasses.replace(s.intervals[0], error_gain=g, state_gain=g)
             t = dataclasses.replace(s, intervals=(c0, *s.intervals[1:]))
-            assert t.interval_state_gain == g
-        assert t.certified and t.interval_error_gain == g
+        assert t.certified and t.interval_error_gain == g and t.interval_state_gain == g
     # one grid point, one interval or the uncertain cars not proven
     v = s.points.verified.copy()
     v[-1] = False
