@@ -102,22 +102,41 @@ def test_no_pieces_no_certificate(fws):
     assert out.verified is False and "no interval is certified" in out.reason
 
 
-def test_a_rate_bound_at_which_a_frozen_loop_is_unstable_is_refused(fws):
-    # with |dv/dt| = 100 the frozen closed loop (15) [[A + B K, B Kw], [L' dv/dt, -L Bw]] has an
-    # eigenvalue in the right half-plane somewhere in the range (computed below): no quadratic
-    # Lyapunov function exists, so the certificate must be refused (it is proven at 5)
-    rate = 100.0
-    s = schedule(fws, "v", GRID, alpha=0.1, rate_bound=rate)
+def _worst_frozen_abscissa(s, rate: float, per: int) -> float:
+    """The largest real part of an eigenvalue of the frozen closed loop (15) [[A + B K, B Kw],
+    [L' dv/dt, -L Bw]] at ``per`` speeds of each grid interval and dv/dt = +-rate."""
     worst = -math.inf
     for i in range(GRID.size - 1):
         dL = (s.L[i + 1] - s.L[i]) / (GRID[i + 1] - GRID[i])
-        for v in np.linspace(GRID[i], GRID[i + 1], 9)[:-1]:
+        for v in np.linspace(GRID[i], GRID[i + 1], per + 1)[:-1]:
             K, Kw, L = s.gains_at(v)
             p = s.plant_at(v)
             for rho in (rate, -rate):
                 Z = np.block([[p.A + p.B @ K, p.B @ Kw], [dL * rho, -L @ p.Bw]])
                 worst = max(worst, float(np.linalg.eigvals(Z).real.max()))
-    assert worst > 0.1
-    assert s.time_varying.verified is False and s.time_varying.rate_bound == rate
-    ok = schedule(fws, "v", GRID, alpha=0.1, rate_bound=5.0).time_varying
-    assert ok.verified and ok.rate_bound == 5.0
+    return worst
+
+
+@pytest.mark.parametrize("rate", [40.0, 100.0])
+def test_a_rate_bound_at_which_a_frozen_loop_is_unstable_is_refused(fws, rate):
+    # with |dv/dt| = 40 or 100 a frozen closed loop (15) has an eigenvalue in the right
+    # half-plane somewhere in the range (computed here): no quadratic Lyapunov function exists,
+    # so the certificate must be refused. At 100 the LMI's own vertices are unstable; at 40
+    # they are not, and the refusal comes after the search (the LMI has no solution)
+    s = schedule(fws, "v", GRID, alpha=0.1, rate_bound=rate)
+    assert _worst_frozen_abscissa(s, rate, 32) > 0.1
+    tv_cert = s.time_varying
+    assert tv_cert.verified is False and tv_cert.rate_bound == rate
+    assert math.isinf(tv_cert.M) and math.isinf(tv_cert.bound_gain)
+    assert np.array_equal(tv_cert.P, np.eye(3)) and tv_cert.observer == s.observer
+    if rate == 40.0:
+        assert tv_cert.reason == "the common Lyapunov LMI was not solved"
+    else:
+        assert tv_cert.reason == "a frozen closed loop is not Hurwitz"
+
+
+def test_a_rate_bound_with_stable_frozen_loops_is_certified(fws):
+    s = schedule(fws, "v", GRID, alpha=0.1, rate_bound=5.0)
+    assert _worst_frozen_abscissa(s, 5.0, 8) < 0
+    ok = s.time_varying
+    assert ok.verified and ok.rate_bound == 5.0 and ok.reason == ""
