@@ -7,8 +7,9 @@ Two passes per target module (not run in CI: a full run takes hours on 2 cores):
    the target's tests against each mutant (forked, only the tests that reach the mutated
    function). A mutant that no test kills *survives*.
 2. **constants**: mutmut leaves module-level constants alone, so each rounding constant of the
-   target (``U``, ``TINY``, ``_REL``, ``_UP``, ...) is set to 0 and to half its value in turn and
-   the target's tests are run on that copy (one pytest process each).
+   target (``U``, ``TINY``, ``_REL``, ``_UP``, ...) is set to 0, then to 1/2, 1/4, ... of its
+   value (``SHRINKS``) until a test fails, and the target's tests are run on each copy (one
+   pytest process each): how far a constant can shrink before the tests notice.
 
 The work happens in a copy of the repository (``--workdir``, default in the system temp
 folder; kept between runs, so a re-run only redoes what changed). Survivors are printed with
@@ -67,33 +68,97 @@ class Target:
 
 
 _CERTIFY_FUNCTIONS = (
+    # the decay proof and its balanced coordinates
     "verify_decay",
     "_estimate",
     "_balance",
+    "_similar",
     "_unbalance",
+    # the decay search (candidates only: each is proven by verify_decay afterwards)
     "decay_bounds",
     "_decay_bounds",
+    "decay_bound",
     "lyapunov_many",
+    "_abscissa",
     "_search",
+    "_shifted_lyapunov",
+    "_refine",
+    "_lmi_search",
+    "_balancing",
+    # the invariant ellipsoid
     "ellipsoid_Q",
     "ellipsoid_bounds",
+    "_ellipsoid_bounds",
+    # the L1 bounds
     "_inf_norm_upper",
     "_expm_step",
     "l1_gains",
+    "_l1_entrywise",
+    # the certificate
     "certify_arrays",
+    "_tight_gains",
     "_residual_is_zero",
+    "_residual_bounds",
+    "_error_l1",
     "_times",
+    "_checked_alpha",
+    "_state_bounds",
     "certify",
-    "_abscissa",
 )
 _CERTIFY_METHODS = (
     ("DecayBound", "ratio"),
+    ("DecayBound", "envelope"),
+    ("DecayBound", "as_dict"),
+    ("CertificateArrays", "state_gain"),
     ("DecayBounds", "ratio"),
+    ("DecayBounds", "at"),
     ("DecayBounds", "better"),
     ("DecayBounds", "merge"),
+    ("DecayBounds", "single"),
+    ("_DecaySearch", "__init__"),
+    ("_DecaySearch", "__call__"),
+    ("Certificate", "error_envelope"),
+    ("Certificate", "state_envelope"),
+    ("Certificate", "summary"),
 )
 #: How mutmut joins a class and its method in a mutant's name.
 SEP = "\u01c1"
+
+_LMI_FUNCTIONS = (
+    "raise_for_status",
+    "_scale",
+    "_sym",
+    "decay_lmi",
+    "observer_gains",
+    "observer_gain_lmi",
+    "state_feedback_gains",
+    "state_feedback_lmi",
+    "ellipsoid_lmi",
+    "common_lyapunov",
+    "common_observer_gain",
+    "_solve_plain",
+    "vertex_decay_lmi",
+    "vertex_ellipsoid_lmi",
+)
+_SDP_FUNCTIONS = ("_cone_rows", "soc_transform", "small_psd_as_soc", "run_clarabel")
+_SDP_METHODS = tuple(
+    ("BatchSDP", m)
+    for m in (
+        "__init__",
+        "_read_tensor",
+        "_check_map",
+        "_matches",
+        "_pass_small_psd_as_soc",
+        "_probe_map",
+        "_unpack_map",
+        "_set",
+        "_data_at",
+        "_unpack",
+        "_theta",
+        "solve",
+        "_solve_blocks",
+    )
+)
 
 TARGETS: dict[str, Target] = {
     "verify": Target(
@@ -103,7 +168,7 @@ TARGETS: dict[str, Target] = {
     ),
     "certify": Target(
         ("qfi_opt/certify.py",),
-        ("tests/test_proof_certify.py", "tests/test_proof_lmi.py"),
+        ("tests/test_proof_certify.py", "tests/test_proof_lmi.py", "tests/test_proof_l1.py"),
         mutants=tuple(f"qfi_opt.certify.x_{f}__mutmut_*" for f in _CERTIFY_FUNCTIONS)
         + tuple(f"qfi_opt.certify.x{SEP}{c}{SEP}{m}__mutmut_*" for c, m in _CERTIFY_METHODS),
         constants=(("qfi_opt/certify.py", "_UP"),),
@@ -152,8 +217,25 @@ TARGETS: dict[str, Target] = {
     ),
     "lmi": Target(
         ("qfi_opt/lmi.py", "qfi_opt/sdp.py"),
-        ("tests/test_proof_lmi.py",),
+        # test_proof_sdp and test_midsize build BatchSDPs of their own: the templates of the LMIs
+        # are cached before a mutant is switched on, so only these reach BatchSDP.__init__'s steps
+        ("tests/test_proof_lmi.py", "tests/test_proof_sdp.py", "tests/test_midsize.py"),
+        mutants=(
+            *(f"qfi_opt.lmi.x_{f}__mutmut_*" for f in _LMI_FUNCTIONS),
+            f"qfi_opt.lmi.x{SEP}SolveStats{SEP}as_dict__mutmut_*",
+            *(f"qfi_opt.sdp.x_{f}__mutmut_*" for f in _SDP_FUNCTIONS),
+            *(f"qfi_opt.sdp.x{SEP}{c}{SEP}{m}__mutmut_*" for c, m in _SDP_METHODS),
+            f"qfi_opt.sdp.x{SEP}BatchResult{SEP}ok__mutmut_*",
+        ),
         constants=(("qfi_opt/lmi.py", "DELTA"),),
+    ),
+    "l1_bound": Target(
+        ("qfi_opt/l1_bound.py",),
+        ("tests/test_proof_l1.py",),
+    ),
+    "direction_bound": Target(
+        ("qfi_opt/direction_bound.py",),
+        ("tests/test_direction_bound.py",),
     ),
     "plant": Target(
         ("qfi_opt/plant.py",),
@@ -269,11 +351,15 @@ def describe(work: Path, mutant: str) -> str:
     return "\n".join(["  " + ln for ln in lines])
 
 
-def constant_variants(source: str, const: str) -> list[tuple[str, str]]:
-    """(label, patched source): ``const`` removed and halved.
+#: The shrink factors tried on a rounding constant, in order, until a test fails.
+SHRINKS = (2, 4, 8, 16, 64, 256)
 
-    An inflation factor written ``1.0 + e`` is removed as 1.0 and halved as 1.0 + e / 2; any
-    other constant is removed as 0 and halved as its value / 2 (an integer count: // 2).
+
+def constant_variants(source: str, const: str) -> list[tuple[str, str]]:
+    """(label, patched source): ``const`` removed, then shrunk by each of SHRINKS in turn.
+
+    An inflation factor written ``1.0 + e`` is removed as 1.0 and shrunk as 1.0 + e / k; any
+    other constant is removed as 0 and shrunk as its value / k (an integer count: // k).
     """
     pat = re.compile(rf"^({re.escape(const)}(?:: [^=]+)? = )(.+?)(\s*#.*)?$", re.M)
     m = pat.search(source)
@@ -281,14 +367,12 @@ def constant_variants(source: str, const: str) -> list[tuple[str, str]]:
         raise SystemExit(f"constant {const} not found")
     expr = m.group(2)
     if expr.replace(" ", "").startswith("1.0+"):
-        variants = [
-            ("= 1 (no inflation)", "1.0"),
-            ("inflation halved", f"1.0 + (({expr}) - 1.0) / 2"),
-        ]
+        variants = [("= 1 (no inflation)", "1.0")]
+        variants += [(f"inflation / {k}", f"1.0 + (({expr}) - 1.0) / {k}") for k in SHRINKS]
     elif re.fullmatch(r"\d+", expr):
-        variants = [("= 0", "0"), ("halved", f"({expr}) // 2")]
+        variants = [("= 0", "0")] + [(f"// {k}", f"({expr}) // {k}") for k in SHRINKS]
     else:
-        variants = [("= 0", "0"), ("halved", f"({expr}) / 2")]
+        variants = [("= 0", "0")] + [(f"/ {k}", f"({expr}) / {k}") for k in SHRINKS]
     return [
         (f"{const} {label}", source[: m.start(2)] + new + source[m.end(2) :])
         for label, new in variants
@@ -310,13 +394,15 @@ def run_tests(target: Target, work: Path) -> bool:
 
 
 def run_constants(name: str, target: Target, work: Path) -> list[str]:
-    """Each rounding constant removed and halved; return the variants no test noticed."""
+    """Each rounding constant removed, then shrunk further and further until a test fails (how
+    much room the tests leave it); return the variants no test noticed."""
     survived = []
     for source, const in target.constants:
         path = work / source
         original = path.read_text()
+        removed, *shrunk = constant_variants(original, const)
         try:
-            for label, patched in constant_variants(original, const):
+            for i, (label, patched) in enumerate([removed, *shrunk]):
                 path.write_text(patched)
                 t0 = time.perf_counter()
                 passed = run_tests(target, work)
@@ -324,6 +410,8 @@ def run_constants(name: str, target: Target, work: Path) -> list[str]:
                 print(f"[{name}] {label}: {verdict} ({time.perf_counter() - t0:.0f} s)")
                 if passed:
                     survived.append(label)
+                elif i > 0:
+                    break  # the first shrink that a test notices: smaller ones are not tried
         finally:
             path.write_text(original)
     return survived

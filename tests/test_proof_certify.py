@@ -676,3 +676,213 @@ def test_ellipsoid_bounds_without_a_search_or_a_hurwitz_instance_claim_nothing()
         out = cm.ellipsoid_bounds(exact(unstable), n, search=search)
         assert out.gain.tolist() == [math.inf] and np.isnan(out.rate).all()
         assert out.Q.shape == mid.shape
+
+
+# --- the steps of the L1 bound, each attacked directly ------------------------------------------
+def test_inf_norm_upper_covers_the_rounding_of_its_sums_exactly():
+    # rows whose float sums round down: 1 + 2^-53 (|mid| + rad, a tie rounded to even) and
+    # 1 + 3 2^-53 (three such terms added to 1); the bound is >= the exact max row sum of
+    # |mid| + rad for every matrix in the enclosure
+    u = 2.0**-53
+    cases = [
+        (np.array([[[1.0]]]), np.array([[[u]]])),
+        (np.array([[[1.0, u, u, u]] * 4]), np.zeros((1, 4, 4))),
+        (np.array([[[-1.0, 3.0], [0.5, -2.0]]]), np.array([[[u, 1e-3], [0.0, u]]])),
+    ]
+    for mid, rad in cases:
+        up = cm._inf_norm_upper(Enclosure(mid, rad))
+        for k in range(mid.shape[0]):
+            rows = [
+                sum(abs(Fraction(m)) + Fraction(r) for m, r in zip(mr, rr, strict=True))
+                for mr, rr in zip(mid[k].tolist(), rad[k].tolist(), strict=True)
+            ]
+            assert Fraction(float(up[k])) >= max(rows), (mid, rad)
+            assert float(up[k]) <= float(max(rows)) * (1 + 1e-12)
+
+
+@pytest.mark.parametrize("order", [2, 3, 5])
+def test_expm_step_of_a_low_order_encloses_the_exponential_by_its_remainder(order):
+    # with few Taylor terms the remainder bound ||Ah||^{k+1} / (k+1)! / (1 - ||Ah|| / (k+2)) is
+    # what encloses exp(A h) (not the rounding radii); for a positive scalar a h = 1/2 it is
+    # within 1 % of the true remainder sum_{j > k} (a h)^j / j!, so a remainder rounded down, a
+    # term dropped or a hull that misses tau in (0, h] fails
+    from _exact import expm_enclosure
+
+    for A, h in ((np.array([[2.0]]), 0.25), (np.array([[-1.0, 10.0], [0.3, -2.0]]), 0.04)):
+        E, hull = cm._expm_step(exact(A[None]), np.array([h]), order=order)
+        n = A.shape[0]
+        for tau, enc in ((h, E), (0.0, hull), (h / 4, hull), (h / 2, hull), (h, hull)):
+            X = [[Fraction(v) * Fraction(tau) for v in row] for row in A.tolist()]
+            S, R = expm_enclosure(X)
+            mid, rad = frac(enc.mid[0]), frac(enc.rad[0])
+            for i in range(n):
+                for j in range(n):
+                    assert mid[i][j] - rad[i][j] <= S[i][j] - R, (order, tau, i, j)
+                    assert S[i][j] + R <= mid[i][j] + rad[i][j], (order, tau, i, j)
+        # and the enclosure is tight: its radius is the remainder bound, to 2 %
+        nrm = Fraction(float(cm._inf_norm_upper(exact(A[None] * h))[0]))
+        fact = math.factorial(order + 1)
+        rem = nrm ** (order + 1) / fact / (1 - nrm / (order + 2))
+        assert float(E.rad[0].max()) <= float(rem) * 1.02 + 1e-15, order
+
+
+def test_l1_bound_by_interval_powers_covers_its_riemann_sum_and_its_tail():
+    # the scalar loop z' = -l z + d: exp(A [kh, (k+1)h]) has its largest value e^{-l k h} at the
+    # left end, so the entrywise bound is at least the upper Riemann sum h sum_k e^{-l k h} over
+    # [0, T] plus the tail M / |beta| e^{-l T} (T = steps h; the tail is 1e-4 of the whole, far
+    # above the rounding); both computed here to 40 digits
+    import mpmath
+
+    mpmath.mp.dps = 40
+    for lam in (0.25, 4.0):
+        enc = exact(np.array([[[-lam]]]))
+        d = cm.decay_bounds(enc, search="none")
+        gain = float(cm.l1_gains(enc, np.eye(1), np.eye(1), d, method="entrywise")[0])
+        dec = cm.verify_decay(enc, d.P)
+        M, beta = float(dec.M[0]), float(dec.beta[0])
+        T = math.log(1e4 * M) / abs(beta)
+        steps = max(cm.L1_STEPS, math.ceil(2.0 * float(cm._inf_norm_upper(enc)[0]) * T))
+        h = mpmath.mpf(T / steps)
+        q = mpmath.exp(-lam * h)
+        riemann = h * (1 - q**steps) / (1 - q)
+        tail = mpmath.mpf(M) / abs(mpmath.mpf(beta)) * q**steps
+        assert mpmath.mpf(gain) >= riemann + tail, lam
+        # above it by the hull's second-order term (l h)^2 / 2 on each step, at most
+        assert gain <= float(riemann + tail) * (1 + float(lam * h) ** 2), lam
+        # the Lyapunov-norm bound (the default) obeys the integral's closed form as well
+        assert Fraction(float(cm.l1_gains(enc, np.eye(1), np.eye(1), d)[0])) >= 1 / Fraction(lam)
+
+
+def test_a_badly_scaled_enclosure_with_unstable_members_is_refused_in_both_coordinates():
+    # "scaled" (a Jordan block in units diag(1e6, 1e-6)) with diagonal entries in [-3, 1]: its
+    # midpoint is Hurwitz, so the refused bound is retried in balanced coordinates, where it is
+    # refused again (the member with diagonal 1 is unstable); the balanced bound mapped back
+    # claims nothing: M = inf, margin = -inf, as float arrays (DecayBounds' types)
+    F = MATRICES["scaled"]
+    rad = np.diag([2.0, 2.0])[None]
+    enc = Enclosure(F[None], rad)
+    out = cm.decay_bounds(enc)
+    assert not out.verified[0] and out.M[0] == math.inf and out.ratio[0] == math.inf
+    Fb, d = cm._balance(enc)
+    assert (d != 1.0).any()
+    sub = cm._decay_bounds(Fb, "full")
+    assert not sub.verified.any()
+    back = cm._unbalance(sub, d)
+    assert not back.verified[0]
+    assert back.M.dtype == np.float64 and back.M[0] == math.inf
+    assert back.margin.dtype == np.float64 and back.margin[0] == -math.inf
+
+
+def test_l1_entrywise_sum_and_tail_against_exact_arithmetic():
+    # exp(A h) = I / 2 and its hull over [0, h] = I, exactly (no radius): C exp(A k h) G =
+    # 6 / 2^k, so the upper Riemann sum is h sum_k 6 / 2^k, and the tail ||C|| M / |beta|
+    # ||exp(A T) G|| = 2 M / |beta| 5 / 2^steps; the bound is at least their sum, exactly, and
+    # above it by its rounding only (M, beta chosen apart from 1 so that each factor counts)
+    E, hull = exact((np.eye(2) / 2)[None]), exact(np.eye(2)[None])
+    C, G = np.array([[2.0, 0.0]]), np.array([[3.0], [4.0]])
+    M, beta, h, steps = 4.0, -0.5, 0.25, 12
+    out = cm._l1_entrywise(E, hull, C, G, np.array([M]), np.array([beta]), np.array([h]), steps)
+    riemann = sum(Fraction(h) * 6 / Fraction(2) ** k for k in range(steps))
+    tail = 2 * Fraction(M) / abs(Fraction(beta)) * 5 / Fraction(2) ** steps
+    assert Fraction(float(out[0])) >= riemann + tail
+    assert float(out[0]) <= float(riemann + tail) * (1 + 1e-9)
+
+
+def test_the_l1_bounds_of_example_5_1_against_their_closed_forms():
+    # scalar x and e: e' = l2 e - dw/dt, x' = l1 x + b Kw e (l1 = a + b K, l2 = -L Bw, exact
+    # for the float gains), so int |e-response| = 1 / |l2| and the state's impulse response
+    # b Kw (e^{l1 s} - e^{l2 s}) / (l1 - l2) has one sign: int = |b Kw| / (l1 l2), exactly.
+    # The L1 bounds (operator norm and direction-wise; one channel) are at least alpha times
+    # these and above them by the Riemann sum's excess only
+    d = DESIGNS["example 5.1"]
+    alpha = 0.7
+    c = certify(d, alpha=alpha, tight=True)
+    AK, BKw, F, _ = _loop(d)
+    l1, l2, bkw = AK[0][0], F[0][0], BKw[0][0]
+    assert l1 < 0 and l2 < 0 and bkw != 0
+    a = Fraction(alpha)
+    err, state = a / abs(l2), a * abs(bkw) / (l1 * l2)
+    assert c.error_bound_l1 is not None and Fraction(c.error_bound_l1) >= err
+    assert c.error_bound_l1 <= float(err) * (1 + L1_RTOL)
+    for key in ("l1", "l1_direction"):
+        assert Fraction(c.state_bounds[key]) >= state, key
+        assert c.state_bounds[key] <= float(state) * (1 + L1_RTOL), key
+
+
+def _direction_l1(F: np.ndarray, c: np.ndarray, points: int = 8001) -> float:
+    """int_0^inf ||exp(F' s) c|| ds by the trapezoid rule over [0, 60 / |abscissa|] (scipy's
+    expm), shrunk by 1e-3 for the quadrature error: a lower bound of every valid L1 bound of the
+    error (eq. (5): e' = F e - dw/dt, so the response to dw/dt in direction c is exp(F s) c)."""
+    s_max = 60.0 / -np.linalg.eigvals(F).real.max()
+    ds = s_max / (points - 1)
+    step = scipy.linalg.expm(F.T * ds)
+    x, vals = c.copy(), np.empty(points)
+    for k in range(points):
+        vals[k] = np.linalg.norm(x)
+        x = step @ x
+    return float(np.trapezoid(vals, dx=ds)) * (1 - 1e-3)
+
+
+def test_the_error_l1_bound_of_two_channels_covers_each_direction():
+    # nw = 2: the direction-wise refinement is computed too (and noted when it is the smaller);
+    # either way alpha int ||exp(F' s) c|| ds <= the error bound for each unit c
+    d = DESIGNS["nonnormal L"]
+    alpha = 0.7
+    c = certify(d, alpha=alpha, tight=True)
+    F = np.asarray(d.observer_matrix, dtype=float)
+    assert c.error_bound_l1 is not None and c.error_bound_l1 < c.error_bound
+    for v in (np.array([1.0, 0.0]), np.array([0.0, 1.0]), np.array([0.6, -0.8])):
+        assert c.error_bound_l1 >= alpha * _direction_l1(F, v), v
+    # the smaller of the two gains is used, rounded up, and a note names the direction-wise one
+    # (with the operator-norm figure) exactly when it is the smaller
+    arr = cm.certify_arrays(
+        d.plant.A[None], d.plant.B[None], d.plant.Bw[None], d.K[None], d.Kw[None], d.L[None]
+    )
+    for l1, by_dir in ((2.0, 1.5), (1.5, 2.0), (1.5, math.inf), (math.inf, math.inf)):
+        notes: list[str] = []
+        got = cm._error_l1(
+            dataclasses.replace(
+                arr, error_l1_gain=np.array([l1]), error_dir_gain=np.array([by_dir])
+            ),
+            alpha,
+            notes,
+        )
+        if math.isfinite(min(l1, by_dir)):
+            assert Fraction(got) >= Fraction(alpha) * Fraction(min(l1, by_dir)), (l1, by_dir)
+            assert got <= alpha * min(l1, by_dir) * (1 + 1e-15)
+        else:
+            assert got == math.inf
+        assert len(notes) == (by_dir < l1), (l1, by_dir, notes)
+        if notes:
+            assert notes[0].startswith("error_bound_l1 is the direction-wise L1 bound")
+            assert float(notes[0].rsplit(" ", 1)[1]) >= alpha * l1
+
+
+def test_expm_step_beyond_its_remainder_bound_encloses_nothing():
+    # the remainder bound ||Ah||^{k+1} / (k+1)! / (1 - ||Ah|| / (k+2)) holds for ||Ah|| < k + 2
+    # only (beyond it, it is negative: an "enclosure" with a negative radius, excluding exp(A h));
+    # there both enclosures are unbounded, whatever the caller passes
+    A = np.array([[-4000.0, 0.0], [0.0, -1.0]])
+    for h, order in ((0.006, 18), (0.0011, 2), (0.001, 2)):  # ||A h||: 24, 4.4, 4 (= k + 2)
+        E, hull = cm._expm_step(exact(A[None]), np.array([h]), order=order)
+        assert (E.rad == math.inf).all() and (hull.rad == math.inf).all(), (h, order)
+    E, hull = cm._expm_step(exact(A[None]), np.array([0.00099]), order=2)  # 3.96 < 4
+    assert np.isfinite(E.rad).all() and (E.rad > 0).all()
+
+
+def test_a_stiff_loop_gets_enough_steps_or_no_entrywise_bound():
+    # A = diag(-1, -k): int ||exp(A s)|| ds = int e^{-s} ds = 1. The entrywise bound needs
+    # 2 ||A|| T steps to keep ||A h|| <= 1/2 (T = ln(1e4 M) / |beta| ~ 9.2): k = 300 takes
+    # ~5500 steps (more than the default 1500) and is then tight; k = 4000 would need more
+    # than L1_MAX_STEPS and gets no entrywise bound; the default (Lyapunov-norm) bound is
+    # finite and sound for both
+    for k, entrywise_finite in ((300.0, True), (4000.0, False)):
+        enc = exact(np.diag([-1.0, -k])[None])
+        d = cm.decay_bounds(enc)
+        got = float(cm.l1_gains(enc, np.eye(2), np.eye(2), d, method="entrywise")[0])
+        if entrywise_finite:
+            assert 1.0 <= got <= 1.0 + L1_RTOL, k
+        else:
+            assert got == math.inf, k
+        lyap = float(cm.l1_gains(enc, np.eye(2), np.eye(2), d)[0])
+        assert 1.0 <= lyap <= 1.0 + L1_RTOL, k
