@@ -361,10 +361,12 @@ class IntervalFunction:
 
 
 def to_enclosure(lo: Array, hi: Array) -> Enclosure:
-    """Midpoint-radius form of an interval matrix (radius rounded up)."""
-    mid = 0.5 * (lo + hi)
-    rad = np.maximum(hi - mid, mid - lo)
-    rad = rad * (1.0 + 4.0 * 2.0**-52) + 2.0**-52 * np.abs(mid) + 1e-300
+    """Midpoint-radius form of an interval matrix (radius rounded up; an entry with an infinite
+    end becomes NaN, which no verifier accepts)."""
+    with np.errstate(invalid="ignore"):
+        mid = 0.5 * (lo + hi)
+        rad = np.maximum(hi - mid, mid - lo)
+        rad = rad * (1.0 + 4.0 * 2.0**-52) + 2.0**-52 * np.abs(mid) + 1e-300
     return Enclosure(mid, rad)
 
 

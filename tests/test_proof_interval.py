@@ -369,3 +369,20 @@ def test_extrema_of_sin_and_cos_at_large_arguments_are_not_missed():
                 assert hi[i, 0] == 1.0, (name, a, b, hi[i, 0])
             else:
                 assert lo[i, 0] == -1.0, (name, a, b, lo[i, 0])
+
+
+def test_to_enclosure_of_an_unbounded_entry_is_refused_by_the_verifiers():
+    # an infinite end has no midpoint-radius form: the entry becomes NaN (no warning), and no
+    # bound is proven from it
+    from qfi_opt.verify import is_positive_definite, norm2_upper
+
+    inf = math.inf
+    for lo, hi in ((-inf, 1.0), (0.0, inf), (-inf, inf)):
+        with np.errstate(all="raise"):
+            enc = to_enclosure(
+                np.array([[[lo, 0.0], [0.0, 1.0]]]), np.array([[[hi, 0.0], [0.0, 1.0]]])
+            )
+        assert not np.isfinite(enc.rad[0, 0, 0])
+        with np.errstate(invalid="ignore"):  # the verifiers' own NaN arithmetic
+            assert not np.isfinite(norm2_upper(enc)).any()
+            assert not is_positive_definite(enc).any()
