@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import importlib
 import itertools
-import textwrap
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 import pytest
 from _exact import add, cond_at_most, decay_holds, frac, matmul, neg, scale
+from _models import two_state_model
 
 import qfi_opt
 from qfi_opt import load_model, schedule
@@ -277,50 +277,11 @@ def test_a_wrong_common_lyapunov_matrix_never_verifies_a_wrong_claim(monkeypatch
 
 
 # --- the matching condition between grid points -------------------------------------------------------
-_MODEL = textwrap.dedent(
-    '''
-    """A two-state test model: B(v) = [0; b(v)] or [[1, 0], [0, b(v)]], Bw(v) = [e(v); 1]."""
-
-    from __future__ import annotations
-
-    from dataclasses import dataclass
-    from typing import Any
-
-    import casadi as ca
-
-    from qfi_opt.symbolic import parameter
-
-    NAME = "{name}"
-    STATES = ("x1", "x2")
-    INPUTS = {inputs}
-    DISTURBANCES = ("w",)
-    WEIGHTS = {{"Q": [[1.0, 0.0], [0.0, 1.0]], "R": {R}}}
-
-
-    @dataclass(frozen=True)
-    class Parameters:
-        v: float = parameter(0.0, "1", "parameter")
-
-
-    def f(x: Any, u: Any, w: Any, p: Parameters) -> Any:
-        return ca.vertcat({f1}, -x[0] - x[1] + ({b}) * u[{last}] + w[0])
-    '''
-)
-
-
 def _model(tmp_path: Path, name: str, b: str, e: str, two_inputs: bool) -> qfi_opt.SymbolicPlant:
+    """B(v) = [0; b(v)] (one input) or [[1, 0], [0, b(v)]] (two), Bw(v) = [e(v); 1]."""
     f1 = f"x[1] + ({e}) * w[0]" + (" + u[0]" if two_inputs else "")
-    src = _MODEL.format(
-        name=name,
-        inputs='("u1", "u2")' if two_inputs else '("u",)',
-        R="[[1.0, 0.0], [0.0, 1.0]]" if two_inputs else "[[1.0]]",
-        f1=f1,
-        b=b,
-        last=1 if two_inputs else 0,
-    )
-    path = tmp_path / f"{name}.py"
-    path.write_text(src)
-    return load_model(path)
+    f2 = f"-x[0] - x[1] + ({b}) * u[{1 if two_inputs else 0}] + w[0]"
+    return two_state_model(tmp_path, name, f1, f2, 2 if two_inputs else 1)
 
 
 def test_matching_is_proven_only_where_it_holds(tmp_path):

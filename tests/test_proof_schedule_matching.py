@@ -14,13 +14,13 @@ import dataclasses
 import importlib
 import itertools
 import math
-import textwrap
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 import pytest
 from _exact import frac
+from _models import two_state_model
 
 import qfi_opt
 from qfi_opt import load_model, schedule
@@ -29,49 +29,9 @@ from qfi_opt.schedule import _PlantIntervals
 mm = importlib.import_module("qfi_opt.schedule.matching")
 iv = importlib.import_module("qfi_opt.schedule.intervals")
 
-_MODEL = textwrap.dedent(
-    '''
-    """A two-state test model for the matching condition."""
-
-    from __future__ import annotations
-
-    from dataclasses import dataclass
-    from typing import Any
-
-    import casadi as ca
-
-    from qfi_opt.symbolic import parameter
-
-    NAME = "{name}"
-    STATES = ("x1", "x2")
-    INPUTS = {inputs}
-    DISTURBANCES = ("w",)
-    WEIGHTS = {{"Q": [[1.0, 0.0], [0.0, 1.0]], "R": {R}}}
-
-
-    @dataclass(frozen=True)
-    class Parameters:
-        v: float = parameter(0.0, "1", "parameter")
-
-
-    def f(x: Any, u: Any, w: Any, p: Parameters) -> Any:
-        v = p.v
-        return ca.vertcat(-x[0] + x[1] + {f1}, -x[0] - x[1] + {f2})
-    '''
-)
-
 
 def _model(tmp_path: Path, name: str, f1: str, f2: str, m: int) -> qfi_opt.SymbolicPlant:
-    src = _MODEL.format(
-        name=name,
-        inputs='("u1", "u2")' if m == 2 else '("u",)',
-        R="[[1.0, 0.0], [0.0, 1.0]]" if m == 2 else "[[1.0]]",
-        f1=f1,
-        f2=f2,
-    )
-    path = tmp_path / f"{name}.py"
-    path.write_text(src)
-    return load_model(path)
+    return two_state_model(tmp_path, name, f"-x[0] + x[1] + {f1}", f"-x[0] - x[1] + {f2}", m)
 
 
 @pytest.fixture
