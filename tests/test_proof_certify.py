@@ -949,3 +949,157 @@ def test_l1_entrywise_covers_a_sum_that_loses_every_term_after_the_first(monkeyp
     got = cm._l1_entrywise(E, E, one, one, np.ones(1), -np.ones(1), np.ones(1), steps)
     assert Fraction(float(got[0])) >= 1 + (steps - 1) * Fraction(u)
     assert float(got[0]) <= 1 + 1e-10
+
+
+# --- DecayBounds.better / merge: a whole proven instance is kept, never a mix ------------------
+_FIELDS = ("M", "beta", "P", "margin", "p_min", "verified", "method")
+
+
+def _stack(M, beta, verified, tag: str) -> cm.DecayBounds:
+    """A stack whose every field differs per instance and per stack (a mix is visible)."""
+    k = len(M)
+    off = 0.5 if tag == "b" else 0.0
+    return cm.DecayBounds(
+        np.array(M, dtype=float),
+        np.array(beta, dtype=float),
+        np.stack([(i + 1 + off) * np.eye(2) + off for i in range(k)]),
+        np.arange(k) + 0.1 + off,
+        np.arange(k) + 0.2 + off,
+        np.array(verified, dtype=bool),
+        tuple(f"{tag}{i}" for i in range(k)),
+    )
+
+
+def _same(got: cm.DecayBound, want: cm.DecayBound) -> bool:
+    return all(np.array_equal(getattr(got, f), getattr(want, f)) for f in _FIELDS)
+
+
+def test_better_keeps_the_whole_instance_with_the_smaller_proven_ratio():
+    # ratios (self, other): 2 vs 1, 1 vs 2, unverified 0.1 vs 3, 3 vs unverified 0.1,
+    # beta >= 0 (no ratio) vs 5, 4 vs beta >= 0
+    a = _stack([2, 1, 0.1, 3, 1, 4], [-1, -1, -1, -1, 0.5, -1], [1, 1, 0, 1, 1, 1], "a")
+    b = _stack([1, 2, 3, 0.1, 5, 1], [-1, -1, -1, -1, -1, 0.5], [1, 1, 1, 0, 1, 1], "b")
+    want = ["b", "a", "b", "a", "b", "a"]
+    got = a.better(b)
+    assert got.method == tuple(f"{w}{i}" for i, w in enumerate(want))
+    for i, w in enumerate(want):
+        assert _same(got.at(i), (b if w == "b" else a).at(i)), i
+    assert np.array_equal(got.ratio, np.minimum(a.ratio, b.ratio))
+
+
+def test_merge_replaces_only_the_given_entries_and_only_where_better():
+    a = _stack([2, 1, 3, 4, 5], [-1, -1, -1, -1, -1], [1, 1, 1, 1, 1], "a")
+    before = {f: np.copy(getattr(a, f)) for f in _FIELDS}
+    b = _stack([1, 9], [-1, -1], [1, 1], "b")  # for entries 3 (better) and 1 (worse)
+    idx = np.array([3, 1])
+    got = a.merge(idx, b)
+    assert got.method == ("a0", "a1", "a2", "b0", "a4")
+    for i in (0, 1, 2, 4):
+        assert _same(got.at(i), a.at(i)), i
+    assert _same(got.at(3), b.at(0))
+    for f in _FIELDS:  # the stack merged into is left as it was
+        assert np.array_equal(getattr(a, f), before[f]), f
+
+
+# --- Certificate.error_envelope / state_envelope / summary -------------------------------------
+def _quad(f, t: float) -> float:
+    import scipy.integrate
+
+    return float(scipy.integrate.quad(f, 0.0, t, epsabs=0.0, epsrel=1e-13, limit=200)[0])
+
+
+TIMES = (0.0, 0.05, 0.7, 3.0, 20.0)
+
+
+def test_error_envelope_is_eq_8_by_quadrature():
+    c = certify(DESIGNS["example 5.1"], alpha=0.7)
+    M, b, e0 = c.M, c.beta, 0.3
+    for t in TIMES:
+        conv = _quad(lambda s, t=t: c.alpha * M * math.exp(b * (t - s)), t)
+        want = M * math.exp(b * t) * e0 + conv
+        assert c.error_envelope(np.array([t]), e0)[0] == pytest.approx(want, rel=1e-11), t
+    assert c.error_envelope(np.array([1e4 / abs(b)]), e0)[0] <= c.error_bound
+
+
+def _cascade(c, t: float, x0n: float, e0n: float, beta0: float | None = None) -> float:
+    """state_bounds["cascade"] + M0 e^{b0 t} ||x0|| + M0 ||B Kw|| int e^{b0 (t-s)} M e^{b s} e0."""
+    cl = c.closed_loop
+    b0 = cl.beta if beta0 is None else beta0
+    conv = _quad(lambda s: math.exp(b0 * (t - s)) * c.M * math.exp(c.beta * s) * e0n, t)
+    return c.state_bounds["cascade"] + cl.M * math.exp(b0 * t) * x0n + cl.M * c.BKw_norm * conv
+
+
+def _ellipsoid(c, t: float, z0: np.ndarray) -> float:
+    n = c.design.plant.n
+    Q, lam = c.ellipsoid_Q, c.ellipsoid_rate
+    V0 = float(z0 @ np.linalg.solve(Q, z0))
+    qx = float(np.linalg.eigvalsh(Q[:n, :n])[-1])
+    return math.sqrt(qx * (math.exp(-lam * t) * V0 + c.alpha**2 * (1.0 - math.exp(-lam * t))))
+
+
+def test_state_envelope_is_the_smaller_of_the_cascade_and_the_ellipsoid_envelope():
+    d = DESIGNS["example 5.1"]
+    c = certify(d, alpha=0.7)
+    assert all(math.isfinite(c.state_bounds[k]) for k in ("cascade", "ellipsoid"))
+    x0 = np.linspace(1.0, 2.0, d.plant.n)
+    e0 = np.linspace(-0.5, 0.5, d.plant.nw) + 0.1
+    z0 = np.concatenate([x0, e0])
+    x0n, e0n = float(np.linalg.norm(x0)), float(np.linalg.norm(e0))
+    only_cascade = dataclasses.replace(c, ellipsoid_Q=None)
+    only_ellipsoid = dataclasses.replace(c, state_bounds={**c.state_bounds, "cascade": math.inf})
+    unverified_loop = dataclasses.replace(
+        c, closed_loop=dataclasses.replace(c.closed_loop, verified=False)
+    )
+    no_rate = dataclasses.replace(only_ellipsoid, ellipsoid_rate=None)
+    no_bound = dataclasses.replace(c, state_bounds={k: math.inf for k in c.state_bounds})
+    for t in TIMES:
+        ts = np.array([t])
+        cas, ell = _cascade(c, t, x0n, e0n), _ellipsoid(c, t, z0)
+        for cert, want in (
+            (c, min(cas, ell)),
+            (only_cascade, cas),
+            (only_ellipsoid, ell),
+            (unverified_loop, ell),
+            (no_rate, math.inf),
+            (no_bound, math.inf),
+        ):
+            got = float(cert.state_envelope(ts, x0, e0)[0])
+            if math.isinf(want):
+                assert got == math.inf, t
+            else:  # a float evaluation: the ellipsoid's V0 and lambda_max are inflated by 1e-9
+                assert want * (1 - 1e-11) <= got <= want * (1 + 1e-8), (t, got, want)
+
+
+def test_state_envelope_with_equal_or_nearly_equal_rates_bounds_the_convolution():
+    c = certify(DESIGNS["example 5.1"], alpha=0.7)
+    c = dataclasses.replace(c, ellipsoid_Q=None)
+    x0, e0 = np.ones(c.design.plant.n), np.ones(c.design.plant.nw)
+    x0n, e0n = float(np.linalg.norm(x0)), float(np.linalg.norm(e0))
+    for rel in (0.0, 1e-10, -1e-10, 1e-6):
+        b0 = c.beta * (1 + rel)
+        cert = dataclasses.replace(c, closed_loop=dataclasses.replace(c.closed_loop, beta=b0))
+        for t in TIMES[1:]:
+            want = _cascade(c, t, x0n, e0n, beta0=b0)
+            got = float(cert.state_envelope(np.array([t]), x0, e0)[0])
+            # t e^{max(b, b0) t} for the rates within 1e-9, the closed form beyond
+            assert want * (1 - 1e-9) <= got <= want * (1 + 1e-8), (rel, t, got, want)
+
+
+def test_summary_carries_every_figure_of_the_certificate():
+    import json
+
+    d = DESIGNS["example 5.1"]
+    for c in (certify(d, alpha=0.7, tight=True), certify(d, alpha=0.5, w_max=2.0)):
+        s = json.loads(json.dumps(c.summary()))
+        assert set(d.summary()) <= set(s)
+        for key in ("alpha", "M", "beta", "error_bound", "error_bound_l1", "residual_gain"):
+            assert s[key] == getattr(c, key), key
+        for key in ("state_bound", "ellipsoid_rate", "w_max", "verified"):
+            assert s[key] == getattr(c, key), key
+        assert s["state_bounds"] == c.state_bounds
+        assert s["observer_certificate"] == json.loads(json.dumps(c.observer.as_dict()))
+        assert s["closed_loop_certificate"] == json.loads(json.dumps(c.closed_loop.as_dict()))
+        assert s["ellipsoid_Q"] == c.ellipsoid_Q.tolist()
+        assert s["notes"] == list(c.notes)
+    s = dataclasses.replace(c, ellipsoid_Q=None).summary()
+    assert s["ellipsoid_Q"] is None
