@@ -1103,3 +1103,66 @@ def test_summary_carries_every_figure_of_the_certificate():
         assert s["notes"] == list(c.notes)
     s = dataclasses.replace(c, ellipsoid_Q=None).summary()
     assert s["ellipsoid_Q"] is None
+
+
+# --- certify_arrays / _tight_gains of a stack ----------------------------------------------------
+_GAINS = (
+    "error_gain",
+    "cascade_gain",
+    "mismatch_gain",
+    "BKw_norm",
+    "verified",
+    "error_l1_gain",
+    "state_l1_gain",
+    "error_dir_gain",
+    "state_dir_gain",
+)
+
+
+def _arrays(*ds: qfi_opt.Design, **kw) -> cm.CertificateArrays:
+    def st(get):
+        return np.stack([get(d) for d in ds])
+
+    return cm.certify_arrays(
+        st(lambda d: d.plant.A),
+        st(lambda d: d.plant.B),
+        st(lambda d: d.plant.Bw),
+        st(lambda d: d.K),
+        st(lambda d: d.Kw),
+        st(lambda d: d.L),
+        **kw,
+    )
+
+
+def test_certify_arrays_of_a_stack_certifies_each_design_as_if_alone():
+    # example 5.1 (one channel: no direction-wise error bound, the L1 bound is it) with L and 2 L
+    d = DESIGNS["example 5.1"]
+    d2 = design(d.plant, L=2 * d.L)
+    both = _arrays(d, d2, tight=True)
+    for k, dk in enumerate((d, d2)):
+        alone = _arrays(dk, tight=True)
+        for f in _GAINS:
+            got = getattr(both, f)
+            assert got.shape == (2,), f
+            # the same up to the step counts of the L1 sums (chosen for the stack)
+            assert got[k] == pytest.approx(getattr(alone, f)[0], rel=1e-8), (f, k)
+        assert both.ellipsoid.gain[k] == alone.ellipsoid.gain[0]
+        assert both.observer.at(k).M == alone.observer.at(0).M
+        assert both.closed_loop.at(k).beta == alone.closed_loop.at(0).beta
+    assert both.verified.all() and np.isinf(both.error_dir_gain).all()
+    for f in ("error_l1_gain", "state_l1_gain", "state_dir_gain"):
+        assert np.isfinite(getattr(both, f)).all(), f
+    # eq. (9) per unit alpha in closed form: -L Bw = -l (scalar), M = 1, so M / |beta| = 1 / l
+    assert Fraction(both.error_gain[1]) >= 1 / (2 * Fraction(d.L[0, 0]))
+    assert both.error_gain[1] <= 0.5 / d.L[0, 0] * (1 + 1e-8)
+
+
+def test_two_channels_get_a_direction_wise_error_bound():
+    # nw = 2 (nonnormal L): the direction-wise refinement is computed, finite and covers each
+    # direction's exact L1 integral (the error bound uses the smaller of the two)
+    d = DESIGNS["nonnormal L"]
+    arr = _arrays(d, tight=True)
+    F = np.asarray(d.observer_matrix, dtype=float)
+    assert np.isfinite(arr.error_dir_gain[0]) and np.isfinite(arr.error_l1_gain[0])
+    for v in (np.array([1.0, 0.0]), np.array([0.0, 1.0]), np.array([0.6, -0.8])):
+        assert arr.error_dir_gain[0] >= _direction_l1(F, v), v
