@@ -1166,3 +1166,42 @@ def test_two_channels_get_a_direction_wise_error_bound():
     assert np.isfinite(arr.error_dir_gain[0]) and np.isfinite(arr.error_l1_gain[0])
     for v in (np.array([1.0, 0.0]), np.array([0.0, 1.0]), np.array([0.6, -0.8])):
         assert arr.error_dir_gain[0] >= _direction_l1(F, v), v
+
+
+@pytest.mark.parametrize("name", ["example 5.1", "4ws v=30", "nonnormal L", "random"])
+def test_certify_arrays_gains_are_exact_upper_bounds_of_their_products(name):
+    # per unit alpha, each figure in rational arithmetic against the proven factors it is made of
+    # (not through certify, whose own rounding up of alpha times the gain would hide a gain
+    # rounded down)
+    d = DESIGNS[name]
+    arr = _arrays(d)
+    AK, BKw, F, _ = _loop(d)
+    obs, cl = arr.observer.at(0), arr.closed_loop.at(0)
+    assert arr.verified[0] and obs.verified and cl.verified
+    assert decay_holds(F, obs.P, obs.beta) and cond_at_most(obs.P, obs.M)
+    assert decay_holds(AK, cl.P, cl.beta) and cond_at_most(cl.P, cl.M)
+    ratio = Fraction(obs.M) / abs(Fraction(obs.beta))
+    ratio0 = Fraction(cl.M) / abs(Fraction(cl.beta))
+    assert Fraction(arr.error_gain[0]) >= ratio
+    assert norm2_at_most(BKw, Fraction(arr.BKw_norm[0]))
+    assert Fraction(arr.cascade_gain[0]) >= ratio0 * Fraction(arr.BKw_norm[0]) * ratio
+    r = add(BKw, frac(d.plant.Bw))
+    if any(v != 0 for row in r for v in row):
+        assert norm2_at_most(r, Fraction(arr.mismatch_gain[0]) / ratio0)
+    else:
+        assert arr.mismatch_gain[0] >= 0
+    # and no looser than the rounding: a few ulps above the float products
+    assert arr.error_gain[0] <= float(ratio) * (1 + 1e-14)
+    assert arr.cascade_gain[0] <= float(ratio0 * Fraction(arr.BKw_norm[0]) * ratio) * (1 + 1e-14)
+
+
+def test_certify_arrays_without_an_ellipsoid_search_claims_no_ellipsoid():
+    d = DESIGNS["example 5.1"]
+    n, nw = d.plant.n, d.plant.nw
+    for kw in ({"ellipsoid": False}, {"search": "none"}):
+        arr = _arrays(d, **kw)
+        assert np.isinf(arr.ellipsoid.gain).all(), kw
+        assert arr.ellipsoid.Q.shape == (1, n + nw, n + nw) and np.isnan(arr.ellipsoid.rate).all()
+        assert arr.state_gain[0] == arr.cascade_gain[0] and np.isfinite(arr.cascade_gain[0])
+    arr = _arrays(d, ellipsoid=False, tight=True)  # the direction-wise tail then has no Q
+    assert np.isinf(arr.ellipsoid.gain).all() and np.isfinite(arr.state_dir_gain).all()
