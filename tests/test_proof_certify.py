@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import math
+import types
 from fractions import Fraction
 
 import numpy as np
@@ -1119,7 +1120,7 @@ _GAINS = (
 )
 
 
-def _arrays(*ds: qfi_opt.Design, **kw) -> cm.CertificateArrays:
+def _arrays(*ds, **kw) -> cm.CertificateArrays:
     def st(get):
         return np.stack([get(d) for d in ds])
 
@@ -1205,3 +1206,25 @@ def test_certify_arrays_without_an_ellipsoid_search_claims_no_ellipsoid():
         assert arr.state_gain[0] == arr.cascade_gain[0] and np.isfinite(arr.cascade_gain[0])
     arr = _arrays(d, ellipsoid=False, tight=True)  # the direction-wise tail then has no Q
     assert np.isinf(arr.ellipsoid.gain).all() and np.isfinite(arr.state_dir_gain).all()
+
+
+def test_certify_arrays_defaults_and_an_unproven_observer():
+    # the defaults: the full search with the ellipsoid, no L1 bounds (tight=False)
+    d = DESIGNS["example 5.1"]
+    arr = _arrays(d)
+    assert np.isfinite(arr.ellipsoid.gain).all() and np.isfinite(arr.ellipsoid.rate).all()
+    for f in ("error_l1_gain", "state_l1_gain", "error_dir_gain", "state_dir_gain"):
+        assert np.isinf(getattr(arr, f)).all(), f
+    # the search named "full" is the default one: the same proven figures
+    full = _arrays(d, search="full")
+    for f in _GAINS:
+        assert np.array_equal(getattr(arr, f), getattr(full, f)), f
+    # L of the wrong sign (-L Bw not Hurwitz): nothing about the error is proven, and so no
+    # cascade; the closed loop's own figures stay (a float array, inf where unproven)
+    bad = types.SimpleNamespace(plant=d.plant, K=d.K, Kw=d.Kw, L=-d.L)  # design() refuses it
+    both = _arrays(d, bad, tight=True)
+    assert both.verified.tolist() == [True, False]
+    for f in ("error_gain", "cascade_gain", "error_l1_gain"):
+        got = getattr(both, f)
+        assert got.dtype == np.float64 and np.isfinite(got[0]) and got[1] == np.inf, f
+    assert both.mismatch_gain.dtype == np.float64 and np.isfinite(both.mismatch_gain).all()
