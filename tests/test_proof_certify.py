@@ -38,7 +38,7 @@ from _exact import (
 
 import qfi_opt
 from qfi_opt import LinearPlant, certify, design
-from qfi_opt.verify import Enclosure, exact
+from qfi_opt.verify import Enclosure, exact, norm2_upper
 
 cm = importlib.import_module("qfi_opt.certify")
 
@@ -1191,6 +1191,11 @@ def test_certify_arrays_gains_are_exact_upper_bounds_of_their_products(name):
         assert norm2_at_most(r, Fraction(arr.mismatch_gain[0]) / ratio0)
     else:
         assert arr.mismatch_gain[0] >= 0
+    # the product M0 / |beta0| times the proven bound on ||B Kw + Bw|| rounded up, not only
+    # covering ||r|| (the norm bound's own slack would hide a product rounded down)
+    p = d.plant
+    nr = norm2_upper(exact(p.B[None]) @ exact(d.Kw[None]) + exact(p.Bw[None]))[0]
+    assert Fraction(arr.mismatch_gain[0]) >= Fraction(cl.ratio) * Fraction(nr)
     # and no looser than the rounding: a few ulps above the float products
     assert arr.error_gain[0] <= float(ratio) * (1 + 1e-14)
     assert arr.cascade_gain[0] <= float(ratio0 * Fraction(arr.BKw_norm[0]) * ratio) * (1 + 1e-14)
