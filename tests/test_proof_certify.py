@@ -1196,6 +1196,7 @@ def test_certify_arrays_gains_are_exact_upper_bounds_of_their_products(name):
     p = d.plant
     nr = norm2_upper(exact(p.B[None]) @ exact(d.Kw[None]) + exact(p.Bw[None]))[0]
     assert Fraction(arr.mismatch_gain[0]) >= Fraction(cl.ratio) * Fraction(nr)
+    assert arr.mismatch_gain[0] <= cl.ratio * nr * (1 + 1e-14)  # of B Kw + Bw, not another
     # and no looser than the rounding: a few ulps above the float products
     assert arr.error_gain[0] <= float(ratio) * (1 + 1e-14)
     assert arr.cascade_gain[0] <= float(ratio0 * Fraction(arr.BKw_norm[0]) * ratio) * (1 + 1e-14)
