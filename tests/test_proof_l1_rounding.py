@@ -79,3 +79,31 @@ def test_the_tight_tail_covers_its_products_rounded_down(exact_bounds, x):
     got = l1._tail(st, one, one, np.array([2.0]), np.array([-3.0]), np.ones((1, 1, 1)))
     assert Fraction(float(got[0])) >= Fraction(x) / 3
     assert float(got[0]) <= x / 3 * (1 + 1e-14)
+
+
+def test_the_error_term_covers_its_products_rounded_down(exact_bounds):
+    # err_k = h ||C|| M eps_k ||hull|| ||G|| (the error e_k of Phi_k) with every norm exact
+    # (1 x 1 inputs): h = ||C|| = M = ||hull|| = ||G|| = fl(1/3), eps_k = fl(0.7), whose float
+    # product (in _step_terms' order) is below the exact one, so the final upward rounding is
+    # what keeps err_k above it; the main terms' own margins cannot stand in for it (err is
+    # added after them)
+    third, eps = 1.0 / 3.0, 0.7
+    factors = [third, third, third, eps, third, third]
+    exact_err = math.prod(Fraction(f) for f in factors)
+    assert Fraction(math.prod(factors)) < exact_err
+    one = np.array([[third]])
+    cphi = exact(np.array([[[[0.5]]]]))  # (N = 1, 1 step, 1, 1)
+    hull = exact(np.array([[[third]]]))
+    terms = l1._step_terms(
+        {"cphi": cphi},
+        np.array([[eps]]),
+        hull,
+        exact(np.array([[[-1.0]]])),
+        one,
+        one,
+        np.array([third]),
+        np.array([third]),
+    )
+    got = float(terms["err"][0, 0])
+    assert Fraction(got) >= exact_err
+    assert got <= float(exact_err) * (1 + 1e-14)
