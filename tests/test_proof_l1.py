@@ -259,3 +259,25 @@ def test_step_terms_cover_their_specification():
         base = np.linalg.norm(C @ phi[0, k], 2) * nG * h[0] ** 3 / 6
         low, high = base * a**2 * math.exp(a * h[0]), base * fro**2 * math.exp(fro * h[0])
         assert low * below <= terms["rem"][0, k] <= high * (1 + 1e-6)
+
+
+@pytest.mark.parametrize("T", [-1.0, -1e-3, 0.0, 1e-3])
+def test_l1_bound_is_sound_for_any_horizon(T):
+    # int_0^inf e^{-s} ds = 1, whatever horizon T the caller passes: a step h = T / steps <= 0
+    # must not run (negative steps make the Riemann sum negative and exp(A h) grow, so the
+    # contraction e^{beta h} < 1 fails); T = 0 and a short T leave the tail from t = 0 (or the
+    # first chunk), which is a bound
+    l1 = importlib.import_module("qfi_opt.l1_bound")
+    one = np.ones((1, 1))
+    got = l1.l1_lyapunov(
+        exact(np.array([[[-1.0]]])),
+        one,
+        one,
+        np.ones(1),
+        -np.ones(1),
+        np.ones((1, 1, 1)),
+        np.array([T]),
+        steps=1500,
+        max_steps=20000,
+    )
+    assert got[0] == math.inf or Fraction(float(got[0])) >= 1
