@@ -281,3 +281,46 @@ def test_l1_bound_is_sound_for_any_horizon(T):
         max_steps=20000,
     )
     assert got[0] == math.inf or Fraction(float(got[0])) >= 1
+
+
+@pytest.mark.parametrize("r", [1e-4, 0.0])
+def test_recursion_covers_its_specification(r):
+    # _recursion against the module's recursion eps_{k+1} >= e^{beta h} eps_k + M (||Phi_k||_2
+    # ||Delta||_2 + ||rho_k||_2), with every term significant (eps_0 = 1e-3, ||Delta||_2 = 2 r
+    # for a radius of r on every entry) or, with r = 0 and eps_0 = 0, the product's rounding
+    # rho_k alone (eps_k is a rounding-level radius in every real case, so no end-to-end test
+    # sees it); and the enclosures of C Phi_k, C Phi_k G, C Phi_k (I + h A) G and
+    # C Phi_k hull G contain those products
+    l1 = importlib.import_module("qfi_opt.l1_bound")
+    A = np.array([[-1.0, 2.0], [0.0, -3.0]])
+    C, G = np.array([[4.0, 1.0]]), np.array([[2.0, 0.0], [1.0, 2.0]])
+    h, beta, M = 0.25, -1.0, 2.5
+    E_mid = scipy.linalg.expm(A * h) * (1 + 1e-3)  # any midpoint: the recursion takes it as is
+    E = Enclosure(E_mid[None], np.full((1, 2, 2), r))
+    hull = Enclosure((1.5 * np.eye(2))[None], np.full((1, 2, 2), 0.01))
+    eps0 = 1e-3 if r else 0.0
+    st = l1._State(np.eye(2)[None].copy(), np.array([eps0]), np.array([7.0]))
+    args = (np.array([M]), np.array([beta]), np.array([h]))
+    parts, eps_k, out = l1._recursion(E, hull, exact(A[None]), C, G, *args, 3, st)
+    eps = [*eps_k[0], out.eps[0]]
+    assert eps[0] == eps0 and out.total[0] == 7.0
+    phi = np.eye(2)
+    for k in range(3):
+        prod = exact(phi) @ exact(E_mid)
+        rho = np.linalg.norm(prod.rad, 2)
+        lower = math.exp(beta * h) * eps[k] + M * (np.linalg.norm(phi, 2) * 2 * r + rho)
+        upper = math.exp(beta * h) * eps[k] + M * (np.linalg.norm(phi) * 2 * r + 2 * rho)
+        assert lower * (1 - 1e-12) <= eps[k + 1] <= upper * (1 + 1e-9) + 1e-300
+        assert eps[k + 1] > 0
+        for name, want in [
+            ("cphi", C @ phi),
+            ("start", C @ phi @ G),
+            ("end", C @ phi @ (np.eye(2) + h * A) @ G),
+            ("hull", C @ phi @ (1.5 * np.eye(2)) @ G),
+        ]:
+            got = Enclosure(parts[name].mid[0, k], parts[name].rad[0, k])
+            assert (np.abs(got.mid - want) <= got.rad + 1e-12 * np.abs(want).max()).all(), name
+        hull_rad = np.abs(C @ phi) @ np.full((2, 2), 0.01) @ np.abs(G)  # |C Phi_k| rad |G|
+        assert (parts["hull"].rad[0, k] >= hull_rad * (1 - 1e-12)).all()
+        phi = prod.mid
+    np.testing.assert_array_equal(out.phi[0], phi)
