@@ -266,7 +266,8 @@ def test_l1_bound_is_sound_for_any_horizon(T):
     # int_0^inf e^{-s} ds = 1, whatever horizon T the caller passes: a step h = T / steps <= 0
     # must not run (negative steps make the Riemann sum negative and exp(A h) grow, so the
     # contraction e^{beta h} < 1 fails); T = 0 and a short T leave the tail from t = 0 (or the
-    # first chunk), which is a bound
+    # first chunk), which is a bound. With T = 1e-3 the steps are so short (h ~ 7e-7) that
+    # the bound is within ~1.5e-12 of 1: the final (1 + 1e-12) on sum + tail is then needed
     l1 = importlib.import_module("qfi_opt.l1_bound")
     one = np.ones((1, 1))
     got = l1.l1_lyapunov(
@@ -281,6 +282,8 @@ def test_l1_bound_is_sound_for_any_horizon(T):
         max_steps=20000,
     )
     assert got[0] == math.inf or Fraction(float(got[0])) >= 1
+    if T > 0:
+        assert got[0] <= 1 + 1e-11
 
 
 @pytest.mark.parametrize("r", [1e-4, 0.0])
