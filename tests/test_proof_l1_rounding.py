@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import qfi_opt.l1_bound as l1
-from qfi_opt.verify import exact
+from qfi_opt.verify import Enclosure, exact
 
 
 @pytest.fixture
@@ -107,3 +107,48 @@ def test_the_error_term_covers_its_products_rounded_down(exact_bounds):
     got = float(terms["err"][0, 0])
     assert Fraction(got) >= exact_err
     assert got <= float(exact_err) * (1 + 1e-14)
+
+
+def _exp_below(x: float) -> Fraction:
+    """e^x from below to ~2^-250 relative (mpmath at 300 bits), as a Fraction."""
+    import mpmath
+
+    with mpmath.workprec(300):
+        man, ex = mpmath.exp(mpmath.mpf(x)).man_exp
+    return Fraction(int(man)) * Fraction(2) ** int(ex) * (1 - Fraction(1, 2**250))
+
+
+@pytest.mark.parametrize(
+    ("phi", "r", "M", "eps0"),
+    [
+        (0.0, 0.0, 1.0, 1.0 / 7.0),  # the contraction e^{beta h} eps_k decides
+        (1.0 / 3.0, 1.0 / 3.0, 1.0 / 3.0, 0.0),  # M ||Phi_k|| ||Delta|| decides
+        (0.0, 0.0, 1.0, 0.0),  # rho_k alone: the product's allowance of 1e-290 (TINY)
+    ],
+)
+def test_the_eps_recursion_covers_its_roundings(monkeypatch, phi, r, M, eps0):
+    # eps_{k+1} >= e^{beta h} eps_k + M (||Phi_k|| ||Delta|| + ||rho_k||) with the norms exact
+    # (1 x 1: the norm of an enclosure is |mid| + rad, here 0 + rad or |Phi_k| exactly) and
+    # e^{beta h} from below in 300-bit arithmetic, on factors whose float products round down,
+    # so the recursion's own upward roundings (and TINY) are what keep eps_{k+1} above
+    monkeypatch.setattr(
+        l1,
+        "norm2_upper",
+        lambda X: (
+            np.abs(X.mid[..., 0, 0]) + X.rad[..., 0, 0]
+            if hasattr(X, "mid")
+            else np.abs(np.asarray(X)[..., 0, 0])
+        ),
+    )
+    beta, h, e = -1.0, 0.25, 0.5
+    E = Enclosure(np.array([[[e]]]), np.array([[[r]]]))
+    st = l1._State(np.array([[[phi]]]), np.array([eps0]), np.zeros(1))
+    one = np.ones((1, 1))
+    args = (np.array([M]), np.array([beta]), np.array([h]))
+    _, _, out = l1._recursion(E, E, exact(np.array([[[-1.0]]])), one, one, *args, 1, st)
+    rho = Fraction(float((exact(np.array([[[phi]]])) @ exact(np.array([[[e]]]))).rad[0, 0, 0]))
+    want = _exp_below(beta * h) * Fraction(eps0) + Fraction(M) * (Fraction(phi) * Fraction(r) + rho)
+    assert want > 0
+    got = Fraction(float(out.eps[0]))
+    assert got >= want
+    assert got <= want * (1 + Fraction(1, 10**14)) + Fraction(1e-290)
