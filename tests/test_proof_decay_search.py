@@ -19,10 +19,13 @@ a false certificate, only a looser one. These tests pin its quality:
 from __future__ import annotations
 
 import importlib
+import itertools
+from fractions import Fraction
 
 import numpy as np
 import pytest
 import scipy.linalg
+from _exact import cond_at_most, decay_holds
 
 from qfi_opt.errors import InfeasibleError, SolverError
 from qfi_opt.verify import Enclosure, exact
@@ -335,6 +338,42 @@ def test_the_mid_size_search_refines_around_the_lyapunov_theta():
     b = cm.decay_bounds(exact(F), search="full").at(0)
     assert b.verified and b.method == "decay-rate LMI"
     assert 20.0 * (1 - 1e-9) <= b.ratio <= 20.0 * (1 + MIDSIZE_RTOL), b.ratio
+
+
+def assert_proven_at_every_vertex(F: Enclosure, b) -> None:
+    # the decay inequality is affine in F for fixed P and beta: every vertex of the box decides
+    # it for the whole enclosure, in exact arithmetic
+    for k in np.flatnonzero(b.verified):
+        where = list(zip(*np.nonzero(F.rad[k]), strict=True))
+        for signs in itertools.product((-1, 1), repeat=len(where)):
+            V = [[Fraction(float(x)) for x in row] for row in F.mid[k]]
+            for (i, j), sg in zip(where, signs, strict=True):
+                V[i][j] += sg * Fraction(float(F.rad[k, i, j]))
+            assert decay_holds(V, b.P[k], float(b.beta[k])), (k, signs)
+        assert cond_at_most(b.P[k], float(b.M[k]))
+
+
+@pytest.mark.parametrize("search", ["full", "coarse", "none"])
+def test_every_candidate_kept_is_proven_for_the_whole_enclosure(search):
+    # the search works on the midpoints; what it keeps must hold for every member (a rate
+    # proven for the midpoint alone fails at some vertex)
+    cases = [(lam, a) for lam in (0.5, 1.0, 2.0) for a in (3.0, 8.0, 20.0)][:8]
+    F, _ = jordan_stack(cases)
+    enc = Enclosure(F, np.full(F.shape, 1e-4))
+    b = cm.decay_bounds(enc, search=search)
+    assert b.verified.all()
+    assert_proven_at_every_vertex(enc, b)
+
+
+def test_the_mid_size_search_is_proven_for_the_whole_enclosure():
+    F = np.kron(np.eye(4), jordan(1.0, 10.0))
+    rad = np.zeros_like(F)
+    rad[0, 1] = rad[2, 2] = rad[6, 7] = 0.05  # upper triangular: every member Hurwitz
+    enc = Enclosure(np.stack([F, 1.5 * F]), np.stack([rad, rad]))
+    for search in ("full", "coarse"):
+        b = cm.decay_bounds(enc, search=search)
+        assert b.verified.all() and set(b.method) == {"decay-rate LMI"}
+        assert_proven_at_every_vertex(enc, b)
 
 
 # --- decay_bound: one matrix -------------------------------------------------------------------
