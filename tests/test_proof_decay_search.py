@@ -295,15 +295,30 @@ def test_decay_bounds_of_a_mixed_stack_reach_each_optimum():
 
 
 def test_decay_bounds_without_a_search_is_the_lyapunov_equation():
-    # both with an indefinite symmetric part (P = I proves nothing)
+    # both with an indefinite symmetric part (P = I proves nothing); a third matrix whose
+    # Lyapunov equation is singular (eigenvalues 1 and -1) takes nothing from the others
     cases = [(1.0, 10.0), (0.5, 4.0)]
     F, _ = jordan_stack(cases)
+    F = np.concatenate([F, np.diag([1.0, -1.0])[None]])
     b = cm.decay_bounds(exact(F), search="none")
+    assert not b.verified[2]
     for k, (lam, a) in enumerate(cases):
         P = scipy.linalg.solve_continuous_lyapunov(F[k].T, -np.eye(2))
         assert b.method[k] == "Lyapunov equation"
         assert b.ratio[k] == pytest.approx(proven_ratio(F[k], P), rel=1e-6)
         assert b.ratio[k] > 1.5 * 2 * a / lam**2  # far from the optimum
+
+
+def test_a_full_search_of_a_stack_finds_what_each_matrix_gets_alone():
+    # 8 > 2 * _ANCHORS triangular matrices with best rates at different theta: the full search is
+    # per instance (in lockstep), not interpolated (a coarse search loses up to 5 % on these)
+    cases = [(10, 1.5), (10, 2), (10, 3), (10, 4), (5, 6), (3, 8), (10, 1.2), (20, 1.1)]
+    F = np.stack([np.array([[-1.0, a], [0.0, -l2]]) for a, l2 in cases])
+    stack = cm.decay_bounds(exact(F), search="full")
+    alone = np.array(
+        [cm.decay_bounds(exact(F[k : k + 1]), search="full").ratio[0] for k in range(8)]
+    )
+    np.testing.assert_allclose(stack.ratio, alone, rtol=1e-8)
 
 
 def test_a_coarse_search_reaches_the_optimum_when_the_best_rates_agree():
