@@ -404,8 +404,15 @@ def test_decay_bound_of_one_matrix_searches_or_not_and_refuses_clearly():
         (np.array([[0.1, 1.0], [0.0, -1.0]]), "0.1"),
         (np.array([[0.0, 1.0], [-1.0, 0.0]]), "0"),
     ):
-        with pytest.raises(InfeasibleError, match=f"not Hurwitz \\(spectral abscissa {s}\\)"):
+        with pytest.raises(
+            InfeasibleError,
+            match=f"^the matrix is not Hurwitz \\(spectral abscissa {s}\\); no \\(M, beta\\) exists$",
+        ):
             cm.decay_bound(exact(F))
     # Hurwitz midpoint, but the enclosure holds unstable members: nothing can verify
-    with pytest.raises(SolverError, match="rescale its states"):
+    want = (
+        r"^no decay-rate certificate verified for a Hurwitz matrix \(the LMI solutions failed the "
+        r"exact re-check\); the plant may be badly scaled: rescale its states$"
+    )
+    with pytest.raises(SolverError, match=want):
         cm.decay_bound(Enclosure(-np.eye(2), np.full((2, 2), 1.5)))
