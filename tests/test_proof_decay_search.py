@@ -121,7 +121,17 @@ def test_search_finds_each_minimiser_to_the_golden_section_bracket():
     # minimisers below the grid (bracket [lo_end, grid[1]]), inside it, and above it
     # (bracket [grid[-2], hi_end]); the first bracket spans two grid steps, at most 0.4 here
     grid, steps = cm._THETA_GRID, cm._THETA_STEPS
-    xstar = [0.01, 0.13, 0.33, 0.5, 0.81, 0.93, 0.975, 0.998]
+    xstar = [
+        0.01,
+        0.13,
+        0.33,
+        0.5,
+        0.81,
+        0.93,
+        0.96,
+        0.975,
+        0.998,
+    ]  # 0.96: grid 0.95, bracket to 0.99
     q = Quadratics(xstar)
     cm._search(q, grid, steps, 0.0, 0.999)
     assert q.calls == grid.size + 2 + steps  # one new point per golden step
