@@ -343,7 +343,10 @@ def test_a_coarse_search_reaches_the_optimum_when_the_best_rates_agree():
 
 
 def test_a_coarse_search_of_at_most_six_is_the_full_one():
-    F, _ = jordan_stack([(1.0, 10.0), (2.0, 3.0), (0.5, 4.0), (1.0, 4.0), (1.5, 6.0), (1.0, 2.0)])
+    # triangular matrices with best rates at different theta (interpolating the anchors' theta
+    # would lose up to 5 % on some)
+    cases = [(10, 1.5), (10, 2), (10, 3), (10, 4), (5, 6), (3, 8)]
+    F = np.stack([np.array([[-1.0, a], [0.0, -l2]]) for a, l2 in cases])
     full = cm.decay_bounds(exact(F), search="full")
     coarse = cm.decay_bounds(exact(F), search="coarse")
     np.testing.assert_array_equal(coarse.M, full.M)
