@@ -171,7 +171,7 @@ TARGETS: dict[str, Target] = {
         ("tests/test_proof_certify.py", "tests/test_proof_lmi.py", "tests/test_proof_l1.py"),
         mutants=tuple(f"qfi_opt.certify.x_{f}__mutmut_*" for f in _CERTIFY_FUNCTIONS)
         + tuple(f"qfi_opt.certify.x{SEP}{c}{SEP}{m}__mutmut_*" for c, m in _CERTIFY_METHODS),
-        constants=(("qfi_opt/certify.py", "_UP"),),
+        constants=(("qfi_opt/verify.py", "UP"),),
     ),
     "interval": Target(
         ("qfi_opt/interval.py",),
@@ -232,7 +232,7 @@ TARGETS: dict[str, Target] = {
     "l1_bound": Target(
         ("qfi_opt/l1_bound.py",),
         ("tests/test_proof_l1.py", "tests/test_proof_l1_rounding.py"),
-        constants=(("qfi_opt/l1_bound.py", "_UP"),),
+        constants=(("qfi_opt/verify.py", "UP"),),
     ),
     "direction_bound": Target(
         ("qfi_opt/direction_bound.py",),

@@ -37,6 +37,7 @@ from .l1_bound import l1_lyapunov
 from .lyapunov import solve_lyapunov
 from .verify import (
     TINY,
+    UP,
     Enclosure,
     U,
     exact,
@@ -66,7 +67,6 @@ if TYPE_CHECKING:
 Array = NDArray[np.float64]
 Search = Literal["full", "coarse", "none"]
 
-_UP = 1.0 + 2.0**-50  # rounds a positive float result upward by a few ulps
 _GOLD = (math.sqrt(5.0) - 1.0) / 2.0
 
 
@@ -244,7 +244,7 @@ def verify_decay(F: Enclosure, P: Array, method: str = "") -> DecayBounds:
         todo[idx[good]] = False
         slack[idx[~good]] *= 10.0
     with np.errstate(all="ignore"):
-        M = np.maximum(np.sqrt(p_hi / p_lo) * _UP, 1.0)
+        M = np.maximum(np.sqrt(p_hi / p_lo) * UP, 1.0)
         verified = np.isfinite(beta) & (beta < 0) & (p_lo > 0) & np.isfinite(M)
         margin = np.where(verified, low / p_hi, -np.inf)
     return DecayBounds(
@@ -598,7 +598,7 @@ def ellipsoid_bounds(
         DD = d[:, :, None] * d[:, None, :]
         Q = sub.Q * DD
         proven = np.isfinite(sub.gain) & (Q / DD == sub.Q).all(axis=(1, 2))  # D Q_b D exact
-        bound = np.sqrt(np.maximum(max_eig_upper(Q[:, :n, :n]), 0.0)) * _UP
+        bound = np.sqrt(np.maximum(max_eig_upper(Q[:, :n, :n]), 0.0)) * UP
     gain, Q_all, rate = out.gain.copy(), out.Q.copy(), out.rate.copy()
     gain[idx] = np.where(proven, bound, np.inf)
     Q_all[idx] = np.where(proven[:, None, None], Q, Q_all[idx])
@@ -663,7 +663,7 @@ def _ellipsoid_bounds(Acl: Enclosure, n: int, search: Search, lam: Array | None)
         mid[:, :nz, nz:], mid[:, nz:, :nz] = G, G.T
         mid[:, nz:, nz:] = -lam[:, None, None] * np.eye(nw)
         proven = is_positive_definite(Enclosure(-mid, rad)) & (min_eig_lower(Q) > 0)
-        bound = np.sqrt(np.maximum(max_eig_upper(Q[:, :n, :n]), 0.0)) * _UP
+        bound = np.sqrt(np.maximum(max_eig_upper(Q[:, :n, :n]), 0.0)) * UP
         gain[idx[proven]] = bound[proven]
         Q_best[idx[proven]] = Q[proven]
         todo[idx[proven]] = False
@@ -845,10 +845,10 @@ def certify_arrays(
     BKw = exact(B) @ exact(Kw)
     obs = decay_bounds(F, search=search)
     cl = decay_bounds(AK, search=search)
-    error_gain = np.where(obs.verified, obs.ratio * _UP, np.inf)
+    error_gain = np.where(obs.verified, obs.ratio * UP, np.inf)
     nbkw = norm2_upper(BKw)
-    cascade = np.where(cl.verified, cl.ratio * nbkw * error_gain * _UP, np.inf)
-    mismatch = np.where(cl.verified, cl.ratio * norm2_upper(BKw + exact(Bw)) * _UP, np.inf)
+    cascade = np.where(cl.verified, cl.ratio * nbkw * error_gain * UP, np.inf)
+    mismatch = np.where(cl.verified, cl.ratio * norm2_upper(BKw + exact(Bw)) * UP, np.inf)
     N, n = A.shape[0], A.shape[1]
     nw = Bw.shape[2]
     mid = np.zeros((N, n + nw, n + nw))
@@ -1049,7 +1049,7 @@ def _residual_bounds(
     p = design.plant
     if w_max is not None:
         extra = _times(w_max, residual_gain)
-        return {k: (v + extra) * _UP for k, v in bounds.items()}, [
+        return {k: (v + extra) * UP for k, v in bounds.items()}, [
             f"the state bounds include {extra:.3g} for the residual of B Kw + Bw "
             f"under ||w|| <= w_max = {w_max:g}"
         ]
@@ -1087,7 +1087,7 @@ def _error_l1(arr: CertificateArrays, alpha: float, notes: list[str]) -> float:
 
 def _times(alpha: float, gain: float) -> float:
     """alpha * gain, rounded up; inf when the gain is not proven."""
-    return alpha * gain * _UP if math.isfinite(gain) else math.inf
+    return alpha * gain * UP if math.isfinite(gain) else math.inf
 
 
 def _checked_alpha(alpha: Any, w_max: float | None) -> float:
@@ -1139,7 +1139,7 @@ def _state_bounds(
         else:
             bounds["cascade"] = (
                 bounds["cascade"] + _times(w_max, float(arr.mismatch_gain[0]))
-            ) * _UP
+            ) * UP
             notes.append(f"state bound assumes ||w|| <= w_max = {w_max:g}")
     if design.matched and tight:
         bounds["l1"] = _times(alpha, float(arr.state_l1_gain[0]))

@@ -28,13 +28,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .verify import TINY, Enclosure, U, exact, max_eig_upper, min_eig_lower, norm2_upper
+from .verify import TINY, UP, Enclosure, U, exact, max_eig_upper, min_eig_lower, norm2_upper
 
 __all__ = ["l1_lyapunov", "spectral_norm_upper"]
 
 Array = NDArray[np.float64]
-
-_UP = 1.0 + 2.0**-50
 
 
 def spectral_norm_upper(X: Enclosure) -> Array:
@@ -51,8 +49,8 @@ def spectral_norm_upper(X: Enclosure) -> Array:
     gram = mid.T @ mid if X.mid.shape[-1] <= X.mid.shape[-2] else mid @ mid.T
     with np.errstate(invalid="ignore", over="ignore"):
         lam = max_eig_upper(gram)
-        spec = np.sqrt(np.maximum(lam, 0.0)) * _UP + norm2_upper(Enclosure(0.0 * X.rad, X.rad))
-    spec = np.where(np.isfinite(spec), spec * _UP + TINY, np.inf)
+        spec = np.sqrt(np.maximum(lam, 0.0)) * UP + norm2_upper(Enclosure(0.0 * X.rad, X.rad))
+    spec = np.where(np.isfinite(spec), spec * UP + TINY, np.inf)
     return np.minimum(fro, spec)
 
 
@@ -94,7 +92,7 @@ def _recursion(
     n = E.mid.shape[1]
     with np.errstate(all="ignore"):
         delta = norm2_upper(Enclosure(np.zeros_like(E.rad), E.rad))
-        contract = np.exp(beta * h) * _UP  # ||exp(A h)||_P <= e^{beta h}
+        contract = np.exp(beta * h) * UP  # ||exp(A h)||_P <= e^{beta h}
     Ce, Ge = exact(C), exact(G)
     first = (exact(np.broadcast_to(np.eye(n), A.mid.shape)) + A.scale(h)) @ Ge  # (I + h A) G
     Phi, eps = st.phi, st.eps
@@ -110,7 +108,7 @@ def _recursion(
         prod = exact(Phi) @ exact(E.mid)
         with np.errstate(all="ignore"):
             rho = norm2_upper(Enclosure(np.zeros_like(prod.rad), prod.rad))
-            eps = (contract * eps + M * (norm2_upper(Phi) * delta + rho) * _UP) * _UP + TINY
+            eps = (contract * eps + M * (norm2_upper(Phi) * delta + rho) * UP) * UP + TINY
         Phi = prod.mid
     stacked = {k: _stack(v) for k, v in parts.items()}
     return stacked, np.stack(eps_k, 1), _State(Phi, eps, st.total)
@@ -132,11 +130,11 @@ def _step_terms(
     nC, nG = _norm(C), _norm(G)
     with np.errstate(all="ignore"):
         a = norm2_upper(A)
-        rem = (a * a * h**3 * np.exp(a * h) / 6.0 * _UP * _UP)[:, None]
+        rem = (a * a * h**3 * np.exp(a * h) / 6.0 * UP * UP)[:, None]
         cphi = spectral_norm_upper(parts["cphi"])
         hk = h[:, None]
-        err = hk * nC * M[:, None] * eps_k * norm2_upper(hull)[:, None] * nG * _UP
-        return {"rem": cphi * nG * rem * _UP, "err": err}
+        err = hk * nC * M[:, None] * eps_k * norm2_upper(hull)[:, None] * nG * UP
+        return {"rem": cphi * nG * rem * UP, "err": err}
 
 
 def _chunk(
@@ -159,10 +157,10 @@ def _chunk(
     with np.errstate(all="ignore"):
         hk = h[:, None]
         upper = hk * nrm["hull"]
-        trap = (0.5 * hk * (nrm["start"] + nrm["end"]) * _UP + terms["rem"]) * _UP
-        per_step = np.minimum(upper, trap) * _UP + terms["err"]
+        trap = (0.5 * hk * (nrm["start"] + nrm["end"]) * UP + terms["rem"]) * UP
+        per_step = np.minimum(upper, trap) * UP + terms["err"]
         total = st.total + per_step.sum(axis=1) * (1.0 + (steps + 2) * U * 2)
-    return _State(st.phi, st.eps, total * _UP)
+    return _State(st.phi, st.eps, total * UP)
 
 
 def _norm(X: Array) -> float:
@@ -183,12 +181,12 @@ def _tail(st: _State, C: Array, G: Array, M: Array, beta: Array, P: Array) -> Ar
     nC, nG = _norm(C), _norm(G)
     with np.errstate(all="ignore"):
         end = norm2_upper(exact(st.phi) @ exact(G)) + M * st.eps * nG
-        plain = nC * M / np.abs(beta) * end * _UP * _UP
+        plain = nC * M / np.abs(beta) * end * UP * UP
         Y = exact(st.phi) @ exact(G)
         p_lo, p_hi = min_eig_lower(P), max_eig_upper(P)
-        quad = np.sqrt(np.maximum(max_eig_upper((Y.T @ exact(P) @ Y).sym()), 0.0)) * _UP
-        in_p = (quad + st.eps * np.sqrt(p_hi) * nG * _UP) * _UP
-        tight = nC * in_p / np.sqrt(p_lo) / np.abs(beta) * _UP * _UP
+        quad = np.sqrt(np.maximum(max_eig_upper((Y.T @ exact(P) @ Y).sym()), 0.0)) * UP
+        in_p = (quad + st.eps * np.sqrt(p_hi) * nG * UP) * UP
+        tight = nC * in_p / np.sqrt(p_lo) / np.abs(beta) * UP * UP
         tight = np.where((p_lo > 0) & np.isfinite(tight), tight, np.inf)
     return np.minimum(plain, tight)
 

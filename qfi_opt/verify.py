@@ -19,7 +19,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
+    "TINY",
+    "UP",
     "Enclosure",
+    "U",
     "exact",
     "is_positive_definite",
     "max_eig_upper",
@@ -31,6 +34,9 @@ Array = NDArray[np.float64]
 
 U = 2.0**-53  # unit roundoff of float64
 TINY = 1e-290  # covers underflow in the error terms
+# 1 + 8u: a positive float result (itself rounded to nearest, <= u off) times UP (rounded to
+# nearest again) lies above the exact value as long as fewer than ~7 roundings of u are owed
+UP = 1.0 + 2.0**-50
 
 
 def gamma(k: int) -> float:

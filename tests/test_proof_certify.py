@@ -473,7 +473,7 @@ def test_expm_step_encloses_the_exact_exponential():
 
 @pytest.mark.parametrize("c", [3.0, 5.0, 7.0, 1e6 + 1])  # fl(sqrt 3)^2 < 3: the root falls short
 def test_m_covers_the_rounding_of_its_square_root_with_exact_eigenvalue_bounds(monkeypatch, c):
-    # M = sqrt(p_hi / p_lo) rounded up (_UP): shown with the tightest valid bounds, the exact
+    # M = sqrt(p_hi / p_lo) rounded up (verify.UP): shown with the tightest valid bounds, the exact
     # eigenvalues 1 and c of P = diag(1, c) (min_eig_lower's own bounds are looser by far more
     # than the rounding, so they hide it); F = -I, F'P + PF = -2 P: beta = -1, M^2 >= c exactly
     P = np.diag([1.0, c])[None]
@@ -648,7 +648,7 @@ def _tight_max_eig_upper(S: np.ndarray) -> np.ndarray:
 
 
 def test_the_ellipsoid_bound_covers_the_rounding_of_its_square_root(monkeypatch):
-    # g = sqrt(lambda_max(Q_xx)) rounded up (_UP), shown with a tight lambda_max bound, in the
+    # g = sqrt(lambda_max(Q_xx)) rounded up (verify.UP), shown with a tight lambda_max bound, in the
     # original coordinates (example 5.1) and in balanced ones (the 4WS in diag(1e-6, 1e6) units)
     monkeypatch.setattr(cm, "max_eig_upper", _tight_max_eig_upper)
     for name in ("example 5.1", "4ws scaled"):

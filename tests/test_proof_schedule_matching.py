@@ -25,6 +25,7 @@ from _models import two_state_model
 import qfi_opt
 from qfi_opt import load_model, schedule
 from qfi_opt.schedule import _PlantIntervals
+from qfi_opt.verify import Enclosure
 
 mm = importlib.import_module("qfi_opt.schedule.matching")
 iv = importlib.import_module("qfi_opt.schedule.intervals")
@@ -234,3 +235,37 @@ def test_a_grid_point_whose_gain_is_not_matched_loses_its_state_bound(fws_schedu
 @pytest.fixture
 def fws_schedule():
     return schedule(load_model("four_wheel_steering"), "v", np.linspace(5.0, 60.0, 5), alpha=0.1)
+
+
+def _box(mid, rad) -> Enclosure:
+    return Enclosure(np.asarray(mid, dtype=np.float64), np.asarray(rad, dtype=np.float64))
+
+
+@pytest.mark.parametrize("r", [1.0, 1.5, 1.99])
+def test_a_box_holding_a_singular_matrix_is_never_proven_nonsingular(r):
+    # W = diag(1, [1 - r, 1 + r]) holds diag(1, 0) for r >= 1; C = mid(W)^-1 = I gives
+    # ||C W - I|| = r exactly (the Neumann test's threshold is 1, whatever the overestimate)
+    W = _box(np.eye(2), np.diag([0.0, r]))
+    assert bool(mm._nonsingular(W)) is False
+    assert bool(mm._nonsingular(_box(np.eye(2), np.diag([0.0, 0.999])))) is True
+
+
+def test_nonsingular_decides_each_matrix_of_a_stack_alone():
+    # 4 x 4 boxes, n x n blocks (n = 2, 3, 4) beside an exact identity: every other one around
+    # a rank-deficient W0 (its last column a mix of the others, W0 inside the box), the rest
+    # diagonally dominant; each decided alone, in one stack
+    rng = np.random.default_rng(11)
+    mid, rad = np.tile(np.eye(4), (60, 1, 1)), np.zeros((60, 4, 4))
+    for k in range(60):
+        n = 2 + k % 3
+        W0 = rng.normal(size=(n, n))
+        if k % 2:
+            W0[:, -1] = W0[:, :-1] @ rng.normal(size=n - 1)
+        else:
+            W0 += 3.0 * n * np.eye(n)
+        rad[k, :n, :n] = 1e-3
+        mid[k, :n, :n] = W0 + rng.uniform(-1.0, 1.0, size=(n, n)) * 1e-3
+    got = np.asarray(mm._nonsingular(_box(mid, rad)))
+    assert got.tolist() == [k % 2 == 0 for k in range(60)]
+    singular_mid = _box(np.stack([np.zeros((2, 2)), np.eye(2)]), np.zeros((2, 2, 2)))
+    assert np.asarray(mm._nonsingular(singular_mid)).tolist() == [False, True]

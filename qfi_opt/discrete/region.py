@@ -30,7 +30,7 @@ from ..arguments import checked, real
 from ..certify import Certificate
 from ..errors import InputError
 from ..limits import Limits
-from ..verify import Enclosure, exact, max_eig_upper
+from ..verify import UP, Enclosure, exact, max_eig_upper
 from .certificate import (
     Cap,
     DiscreteCertificate,
@@ -50,9 +50,9 @@ def _row_level(r: Enclosure, Q: np.ndarray) -> float:
     """A proven upper bound on sqrt(r Q r') for every row r of the (1, k) enclosure:
     ||Q^{1/2} r'|| <= sqrt(mid Q mid') + sqrt(lambda_max(Q)) ||rad||."""
     e = exact(r.mid) @ exact(Q) @ exact(r.mid.T)
-    quad = max(float(e.mid[0, 0] + e.rad[0, 0]), 0.0) * (1 + 2.0**-50)
+    quad = max(float(e.mid[0, 0] + e.rad[0, 0]), 0.0) * UP
     spread = math.sqrt(max(float(max_eig_upper(Q)), 0.0)) * float(np.linalg.norm(r.rad))
-    return (math.sqrt(quad) + spread) * (1 + 2.0**-50)
+    return (math.sqrt(quad) + spread) * UP
 
 
 def _continuous(c: Certificate, lim: Limits, w_max: float) -> InputRegion:

@@ -22,14 +22,12 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from ..certify import _search
-from ..verify import Enclosure, exact, is_positive_definite, max_eig_upper, min_eig_lower
+from ..verify import UP, Enclosure, U, exact, is_positive_definite, max_eig_upper, min_eig_lower
 
 __all__ = ["SteinBound", "best_stein", "div_up", "mu_bound", "rate_search", "verify_stein"]
 
 Array = NDArray[np.float64]
 
-U = 2.0**-53
-UP = 1.0 + 2.0**-50
 #: Rate searches: x = s + (1 - s)(1 - theta) for theta on this grid (s: the smallest admissible
 #: value), then golden-section steps.
 THETA_GRID = np.array([0.05, 0.2, 0.4, 0.6, 0.75, 0.87, 0.95, 0.99])

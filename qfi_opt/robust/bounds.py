@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 from .. import lmi
 from ..certify import DecayBounds, verify_decay
 from ..verify import (
+    UP,
     Enclosure,
     exact,
     is_positive_definite,
@@ -45,7 +46,6 @@ from .family import AffineTest, Family, _each, abscissa_nan, eigvalsh_nan, norm_
 
 Array = NDArray[np.float64]
 
-_UP = 1.0 + 2.0**-50
 _GOLD = (math.sqrt(5.0) - 1.0) / 2.0
 #: Ellipsoid search: lam = |abscissa| g, g log-spaced in (0, 2), then golden steps; the share s
 #: of lam given to w searched on logit(s) in [-_LOGIT, _LOGIT] (s in [1e-6, 1 - 1e-6], so the
@@ -149,7 +149,7 @@ def verify_decay_family(fam: Family, P: Array, method: str = "") -> DecayBounds:
         todo &= ~good
         slack = np.where(todo, slack * 10.0, slack)
     with np.errstate(all="ignore"):
-        M = np.maximum(np.sqrt(p_hi / p_lo) * _UP, 1.0)
+        M = np.maximum(np.sqrt(p_hi / p_lo) * UP, 1.0)
         verified = np.isfinite(beta) & (beta < 0) & (p_lo > 0) & np.isfinite(M)
     structured = DecayBounds(
         np.where(verified, M, np.inf),
@@ -290,12 +290,12 @@ def lyapunov_route(
     """
     P = decay.P
     GPG = (G1.hull.T @ exact(P)) @ G1.hull
-    g1 = np.sqrt(np.maximum(eig_upper(GPG), 0.0)) * _UP
-    g2 = np.sqrt(np.maximum(eig_upper(P[:, n:, n:]), 0.0)) * _UP
+    g1 = np.sqrt(np.maximum(eig_upper(GPG), 0.0)) * UP
+    g2 = np.sqrt(np.maximum(eig_upper(P[:, n:, n:]), 0.0)) * UP
     with np.errstate(all="ignore"):
-        rho = (w_max * g1 * _UP + alpha * g2) * _UP / np.abs(decay.beta) * _UP
-        X = rho / np.sqrt(_projection_lower(P, slice(0, n))) * _UP
-        E = rho / np.sqrt(_projection_lower(P, slice(n, None))) * _UP
+        rho = (w_max * g1 * UP + alpha * g2) * UP / np.abs(decay.beta) * UP
+        X = rho / np.sqrt(_projection_lower(P, slice(0, n))) * UP
+        E = rho / np.sqrt(_projection_lower(P, slice(n, None))) * UP
     ok = decay.verified & (decay.beta < 0)
     return (
         np.where(ok & np.isfinite(X), X, np.inf),
@@ -318,16 +318,16 @@ def cascade_route(
     Fxx, Fee = Z.block(xs, xs), Z.block(es, es)
     cl = best_decay(Fxx, [decay_candidates(Fxx.center.mid), *P_x])
     ob = best_decay(Fee, [decay_candidates(Fee.center.mid), *P_e])
-    g0, ge = cl.ratio * _UP, ob.ratio * _UP
+    g0, ge = cl.ratio * UP, ob.ratio * UP
     nxe, nex = norm_upper(Z.block(xs, es)), norm_upper(Z.block(es, xs))
     nD, nLD = norm_upper(Z.block(xs, gs)), norm_upper(Z.block(es, gs))
     with np.errstate(all="ignore"):
-        a_x = g0 * nD * w_max * _UP
-        a_e = ge * (nLD * w_max * _UP + alpha) * _UP
-        b, d = g0 * nxe * _UP, ge * nex * _UP
-        den = (1.0 - b * d * _UP) / _UP
-        X = (a_x + b * a_e) * _UP**2 / den
-        E = (a_e + d * a_x) * _UP**2 / den
+        a_x = g0 * nD * w_max * UP
+        a_e = ge * (nLD * w_max * UP + alpha) * UP
+        b, d = g0 * nxe * UP, ge * nex * UP
+        den = (1.0 - b * d * UP) / UP
+        X = (a_x + b * a_e) * UP**2 / den
+        E = (a_e + d * a_x) * UP**2 / den
     ok = cl.verified & ob.verified & (den > 0) & np.isfinite(X) & np.isfinite(E)
     return np.where(ok, X, np.inf), np.where(ok, E, np.inf)
 
@@ -474,7 +474,7 @@ def _verify_ellipsoid(
         Q = np.where(np.isfinite(Q), Q, 0.0)
         test = _ellipsoid_test(Z.take(k), Q, w_max)
         ok = test.holds(_ellipsoid_const(Q, G2, lam[k], s[k])) & (min_eig_lower(Q) > 0)
-        bound = np.sqrt(np.maximum(eig_upper(Q[:, rows, rows]), 0.0)) * _UP
+        bound = np.sqrt(np.maximum(eig_upper(Q[:, rows, rows]), 0.0)) * UP
         out[k[ok]] = bound[ok]
         todo[k[ok]] = False
     return out
@@ -511,7 +511,7 @@ def _vertex_ellipsoids(
         Q = 0.5 * (Q + Q.transpose(0, 2, 1))
         test = _ellipsoid_test(Z.take(k), Q, w_max)
         ok = test.holds(_ellipsoid_const(Q, G2, lam[k], s[k])) & (min_eig_lower(Q) > 0)
-        bound = np.sqrt(np.maximum(eig_upper(Q[:, rows, rows]), 0.0)) * _UP
+        bound = np.sqrt(np.maximum(eig_upper(Q[:, rows, rows]), 0.0)) * UP
         out[k[ok]] = bound[ok]
         todo[k[ok]] = False
         delta[k] = 2.0 * np.where(np.isfinite(test.rest), test.rest, np.inf) + delta[k]

@@ -19,9 +19,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..certify import _UP, DecayBounds, ellipsoid_bounds, lyapunov_many, verify_decay
+from ..certify import DecayBounds, ellipsoid_bounds, lyapunov_many, verify_decay
 from ..plant import MATCH_RTOL
-from ..verify import Enclosure, norm2_upper
+from ..verify import UP, Enclosure, norm2_upper
 from .enclosure import _bisect, _closed_loop_enclosure, _concat, _enclose, _Pieces, _PlantIntervals
 
 if TYPE_CHECKING:
@@ -138,13 +138,13 @@ def _record(level: _Level, results: dict[int, list[_PieceResult]]) -> None:
 
     The gains are rounded up: M / |beta| takes one rounding to nearest, the cascade
     M0 ||Bw|| (1 + MATCH_RTOL) / |beta0| * eg five more (``nbw`` included), each a relative
-    loss <= u, and ``* _UP`` (1 + 8u, itself rounded) more than covers them.
+    loss <= u, and ``* UP`` (1 + 8u, itself rounded) more than covers them.
     """
     obs, cl, nbw, ell = level.observer, level.closed_loop, level.Bw_norm, level.ellipsoid_gain
     for k in np.flatnonzero(level.ok):
         i = int(level.pieces.seg[k])
-        eg = float(obs.M[k] / abs(obs.beta[k])) * _UP
-        sg = min(float(cl.M[k] * nbw[k] / abs(cl.beta[k])) * eg * _UP, float(ell[k]))
+        eg = float(obs.M[k] / abs(obs.beta[k])) * UP
+        sg = min(float(cl.M[k] * nbw[k] / abs(cl.beta[k])) * eg * UP, float(ell[k]))
         results[i].append((float(obs.beta[k]), float(cl.beta[k]), eg, sg))
 
 

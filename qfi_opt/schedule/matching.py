@@ -81,9 +81,15 @@ def _B_enclosure(pi: _PlantIntervals, lo: Array, hi: Array) -> Enclosure:
 
 
 def _full_row_rank(Br: Enclosure) -> NDArray[np.bool_] | bool:
-    """True where every matrix in the enclosure has full row rank: W = Br Br' is proven
-    nonsingular by ||C W - I|| < 1 with C = mid(W)^-1 (False where mid(W) is singular)."""
-    W = Br @ Br.T
+    """True where every matrix in the enclosure has full row rank: W = Br Br' is nonsingular
+    for each of them (:func:`_nonsingular` on the enclosure of W)."""
+    return _nonsingular(Br @ Br.T)
+
+
+def _nonsingular(W: Enclosure) -> NDArray[np.bool_] | bool:
+    """True where every matrix in the (stack of square) enclosure W is proven nonsingular:
+    ||C W - I|| < 1 with C = mid(W)^-1 (a singular W0 in W has C W0 singular, so ||C W0 - I|| >= 1;
+    False where mid(W) is singular)."""
     with np.errstate(all="ignore"):
         try:
             C = np.linalg.inv(W.mid)

@@ -19,8 +19,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import lmi
-from ..certify import _UP, verify_decay
-from ..verify import Enclosure
+from ..certify import verify_decay
+from ..verify import UP, Enclosure
 from .enclosure import _closed_loop_enclosure, _Pieces, _PlantIntervals, _split_pieces
 from .intervals import IntervalCertificate
 
@@ -58,8 +58,8 @@ class TimeVaryingCertificate:
 
     @property
     def bound_gain(self) -> float:
-        """M / |beta| rounded up (the quotient's rounding to nearest covered by ``_UP``)."""
-        return self.M / abs(self.beta) * _UP if self.verified and self.beta < 0 else math.inf
+        """M / |beta| rounded up (the quotient's rounding to nearest covered by ``UP``)."""
+        return self.M / abs(self.beta) * UP if self.verified and self.beta < 0 else math.inf
 
     def as_dict(self) -> dict[str, Any]:
         return {
