@@ -1,9 +1,11 @@
-"""Two-state test models, written to a file and loaded as a user's model is (the matching
-condition tests of the schedule): x' = f(x, u, w, v) with the right-hand sides given as text."""
+"""Test models: two-state models written to a file and loaded as a user's model is (the schedule's
+proof tests): x' = f(x, u, w, v) with the right-hand sides given as text; and the 4WS vehicle
+in exact arithmetic."""
 
 from __future__ import annotations
 
 import textwrap
+from fractions import Fraction
 from pathlib import Path
 
 import qfi_opt
@@ -53,3 +55,17 @@ def two_state_model(tmp_path: Path, name: str, f1: str, f2: str, m: int) -> qfi_
     path = tmp_path / f"{name}.py"
     path.write_text(src)
     return load_model(path)
+
+
+def fws_exact(v: float) -> tuple[list, list, list]:
+    """A(v), B(v) of eq. (24) and Bw(v) of eq. (26) in exact arithmetic (the model's floats)."""
+    p = {k: Fraction(x) for k, x in load_model("four_wheel_steering").parameters.items()}
+    m, Iz, a, b, kf, kr, lw = (p[k] for k in ("m", "Iz", "a", "b", "kf", "kr", "lw"))
+    V = Fraction(v)
+    A = [
+        [-(kf + kr) / (m * V), (b * kr - a * kf) / (m * V * V) - 1],
+        [(b * kr - a * kf) / Iz, -(a * a * kf + b * b * kr) / (Iz * V)],
+    ]
+    B = [[kf / (m * V), kr / (m * V)], [a * kf / Iz, -b * kr / Iz]]
+    Bw = [[Fraction(1)], [m * V * lw / Iz]]
+    return A, B, Bw

@@ -26,6 +26,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import pytest
+from _models import two_state_model
 
 from qfi_opt import LinearPlant, certify, design, load_model, schedule
 from qfi_opt.interval import IntervalFunction
@@ -302,46 +303,20 @@ def test_a_matched_state_bound_holds_for_a_constant_disturbance(case: str) -> No
     assert all(b >= reached * (1 - 1e-12) for b in with_w.state_bounds.values())
 
 
-_SAMPLED_MODEL = textwrap.dedent(
-    '''
-    """Bw(v) = [0.1 sin(32 pi v); 1] is in the range of B = [0; 1] only at v = j / 32: the grid
-    points 0 and 1 and all 16 matching samples (2 k + 1) / 32 of [0, 1], and nowhere between."""
-
-    from __future__ import annotations
-
-    from dataclasses import dataclass
-    from typing import Any
-
-    import casadi as ca
-
-    from qfi_opt.symbolic import parameter
-
-    NAME = "sampled_matching"
-    STATES = ("x1", "x2")
-    INPUTS = ("u",)
-    DISTURBANCES = ("w",)
-    WEIGHTS = {"Q": [[1.0, 0.0], [0.0, 1.0]], "R": [[1.0]]}
-
-
-    @dataclass(frozen=True)
-    class Parameters:
-        v: float = parameter(0.0, "1", "parameter")
-
-
-    def f(x: Any, u: Any, w: Any, p: Parameters) -> Any:
-        eps = 0.1 * ca.sin(32.0 * ca.pi * p.v)
-        return ca.vertcat(x[1] + eps * w[0], -x[0] - x[1] + u[0] + w[0])
-    '''
-)
-
-
 def test_a_certified_schedule_does_not_rest_on_sampled_matching(tmp_path: Path) -> None:
     # m < n: matching between grid points is only sampled, yet the interval counts as verified
     # and the schedule as certified with a finite state bound. At v = 1/64 the deployed law has
     # B Kw + Bw = [0.1; 0], so w = W constant drives x to -(A + B K)^-1 [0.1; 0] W.
-    path = tmp_path / "sampled_matching.py"
-    path.write_text(_SAMPLED_MODEL)
-    sched = schedule(load_model(path), "v", [0.0, 1.0], alpha=1.0)
+    # Bw(v) = [0.1 sin(32 pi v); 1] is in the range of B = [0; 1] only at v = j / 32: the grid
+    # points 0 and 1 and all 16 matching samples (2 k + 1) / 32 of [0, 1], and nowhere between
+    model = two_state_model(
+        tmp_path,
+        "sampled_matching",
+        "x[1] + 0.1 * ca.sin(32.0 * ca.pi * v) * w[0]",
+        "-x[0] - x[1] + u[0] + w[0]",
+        1,
+    )
+    sched = schedule(model, "v", [0.0, 1.0], alpha=1.0)
     v = 1.0 / 64.0
     plant = sched.plant_at(v)
     K, Kw, _ = sched.gains_at(v)

@@ -50,6 +50,20 @@ GAIN_RTOL = 1e-6
 
 
 # --- the decay-rate LMI of a triangular 2 x 2 matrix, by hand ---------------------------------------
+
+
+def _minimum(cond, span: float, points: int) -> float:
+    """min over q in [-span, span] of cond(q): the best of ``points`` grid values, refined by
+    a bounded scalar search between the best point's neighbours."""
+    qs = np.linspace(-span, span, points)
+    q0 = qs[np.argmin([cond(q) for q in qs])]
+    step = qs[1] - qs[0]
+    res = scipy.optimize.minimize_scalar(
+        cond, bounds=(q0 - step, q0 + step), method="bounded", options={"xatol": 1e-13}
+    )
+    return float(min(res.fun, cond(q0)))
+
+
 def triangular_min_cond(l1: float, l2: float, a: float, beta: float) -> float:
     """min cond P over P > 0 with F'P + PF <= 2 beta P, F = [[-l1, a], [0, -l2]], beta > -l1, -l2.
 
@@ -69,14 +83,7 @@ def triangular_min_cond(l1: float, l2: float, a: float, beta: float) -> float:
         s, d = (1 + r) / 2, math.hypot((r - 1) / 2, q)
         return (s + d) / (s - d)
 
-    span = 4 * (1 + abs(a) / min(g1, g2))
-    qs = np.linspace(-span, span, 801)
-    q0 = qs[np.argmin([cond(q) for q in qs])]
-    step = qs[1] - qs[0]
-    res = scipy.optimize.minimize_scalar(
-        cond, bounds=(q0 - step, q0 + step), method="bounded", options={"xatol": 1e-13}
-    )
-    return float(min(res.fun, cond(q0)))
+    return _minimum(cond, 4 * (1 + abs(a) / min(g1, g2)), 801)
 
 
 @functools.cache
@@ -353,14 +360,7 @@ def triangular_common_min_cond(mats: list[tuple[float, float, float]], beta: flo
         return (s + d) / (s - d)
 
     g = min(min(l1, l2) + beta for l1, l2, _ in mats)
-    span = 4 * (1 + max(abs(a) for *_, a in mats) / g)
-    qs = np.linspace(-span, span, 1601)
-    q0 = qs[np.argmin([cond(q) for q in qs])]
-    step = qs[1] - qs[0]
-    res = scipy.optimize.minimize_scalar(
-        cond, bounds=(q0 - step, q0 + step), method="bounded", options={"xatol": 1e-13}
-    )
-    return float(min(res.fun, cond(q0)))
+    return _minimum(cond, 4 * (1 + max(abs(a) for *_, a in mats) / g), 1601)
 
 
 #: Pairs of triangular vertices: the first two with a common optimum above that of either

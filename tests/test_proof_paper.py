@@ -24,6 +24,7 @@ import scipy.linalg
 import test_models
 import test_reproduce
 import test_sweep
+from _models import fws_exact
 
 import qfi_opt
 
@@ -108,13 +109,11 @@ def test_every_typed_4ws_closed_form_matches_the_equations(v):
 
 
 def test_the_exact_4ws_of_the_proof_tests_matches_the_equations():
-    import test_proof_schedule
-
     # both exact, from the model's float parameters: equal as rationals
     floats = qfi_opt.load_model("four_wheel_steering").parameters
     p = {k: Fraction(floats[k]) for k in PRINTED}
     for v in (5.0, 30.0, 60.0, 17.3):
-        assert test_proof_schedule.fws_exact(v) == from_equations(v, p)
+        assert fws_exact(v) == from_equations(v, p)
 
 
 def test_typed_parameters_are_the_printed_ones():

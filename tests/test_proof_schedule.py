@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _exact import add, cond_at_most, decay_holds, frac, matmul, neg, scale
-from _models import two_state_model
+from _models import fws_exact, two_state_model
+from _schedule import record_levels
 
 import qfi_opt
 from qfi_opt import load_model, schedule
@@ -38,20 +39,6 @@ matching_module = importlib.import_module("qfi_opt.schedule.matching")
 enclosure_module = importlib.import_module("qfi_opt.schedule.enclosure")
 
 GRID = np.linspace(5.0, 60.0, 5)  # coarse: the proofs need bisection
-
-
-def fws_exact(v: float) -> tuple[list, list, list]:
-    """A(v), B(v) of eq. (24) and Bw(v) of eq. (26) in exact arithmetic (the model's floats)."""
-    p = {k: Fraction(x) for k, x in load_model("four_wheel_steering").parameters.items()}
-    m, Iz, a, b, kf, kr, lw = (p[k] for k in ("m", "Iz", "a", "b", "kf", "kr", "lw"))
-    V = Fraction(v)
-    A = [
-        [-(kf + kr) / (m * V), (b * kr - a * kf) / (m * V * V) - 1],
-        [(b * kr - a * kf) / Iz, -(a * a * kf + b * b * kr) / (Iz * V)],
-    ]
-    B = [[kf / (m * V), kr / (m * V)], [a * kf / Iz, -b * kr / Iz]]
-    Bw = [[Fraction(1)], [m * V * lw / Iz]]
-    return A, B, Bw
 
 
 def speeds_in(lo: float, hi: float, rng: np.random.Generator) -> list[float]:
@@ -146,19 +133,6 @@ def test_gain_enclosure_contains_the_deployed_interpolation(sched):
 
 
 # --- the decay certificates of the pieces ---------------------------------------------------------
-def _record_levels(monkeypatch) -> list:
-    levels = []
-    original = intervals_module._prove_level
-
-    def recording(*args, **kwargs):
-        level = original(*args, **kwargs)
-        levels.append(level)
-        return level
-
-    monkeypatch.setattr(intervals_module, "_prove_level", recording)
-    return levels
-
-
 def _check_levels(sched, levels, rng, per_piece: int = 2) -> int:
     checked = 0
     for level in levels:
@@ -175,7 +149,7 @@ def _check_levels(sched, levels, rng, per_piece: int = 2) -> int:
 
 
 def test_piece_certificates_hold_exactly(monkeypatch, fws):
-    levels = _record_levels(monkeypatch)
+    levels = record_levels(monkeypatch)
     s = schedule(fws, "v", GRID, alpha=0.1)
     assert s.certified
     assert _check_levels(s, levels, np.random.default_rng(4)) >= GRID.size - 1
@@ -190,7 +164,7 @@ def test_piece_certificates_with_optimistic_estimates_hold_exactly(monkeypatch, 
         return beta - factor * np.abs(beta), M
 
     monkeypatch.setattr(cm, "_estimate", optimistic)
-    levels = _record_levels(monkeypatch)
+    levels = record_levels(monkeypatch)
     s = schedule(fws, "v", GRID, alpha=0.1, depth=3)
     _check_levels(s, levels, np.random.default_rng(5))
     for c in s.intervals:  # what an interval claims rests on its pieces' proofs
@@ -209,7 +183,7 @@ def test_piece_certificates_with_wrong_lyapunov_candidates_hold_exactly(monkeypa
         return d[None, :, None] * P * d[None, None, :]
 
     monkeypatch.setattr(intervals_module, "_lyapunov_candidates", wrong)
-    levels = _record_levels(monkeypatch)
+    levels = record_levels(monkeypatch)
     s = schedule(fws, "v", GRID, alpha=0.1, depth=3)
     _check_levels(s, levels, np.random.default_rng(6))
 

@@ -16,7 +16,6 @@ tight, so that a shrunk radius, a dropped rounding factor or a flipped sign fail
 from __future__ import annotations
 
 import importlib
-import textwrap
 from fractions import Fraction
 from pathlib import Path
 from types import SimpleNamespace
@@ -24,6 +23,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from _exact import add, frac, matmul, neg
+from _models import fws_exact, two_state_model
 
 from qfi_opt import load_model
 from qfi_opt.plant import MATCH_RTOL
@@ -149,20 +149,6 @@ def test_closed_loop_enclosure_contains_every_block_exactly():
 
 
 # --- _enclose over pieces of the 4WS vehicle -------------------------------------------------------
-def fws_exact(v: float) -> tuple[list, list, list]:
-    """A(v), B(v) of eq. (24) and Bw(v) of eq. (26) in exact arithmetic (the model's floats)."""
-    p = {k: Fraction(x) for k, x in load_model("four_wheel_steering").parameters.items()}
-    m, Iz, a, b, kf, kr, lw = (p[k] for k in ("m", "Iz", "a", "b", "kf", "kr", "lw"))
-    V = Fraction(v)
-    A = [
-        [-(kf + kr) / (m * V), (b * kr - a * kf) / (m * V * V) - 1],
-        [(b * kr - a * kf) / Iz, -(a * a * kf + b * b * kr) / (Iz * V)],
-    ]
-    B = [[kf / (m * V), kr / (m * V)], [a * kf / Iz, -b * kr / Iz]]
-    Bw = [[Fraction(1)], [m * V * lw / Iz]]
-    return A, B, Bw
-
-
 def _contains(E: Enclosure, k: int, X: list) -> bool:
     return all(
         _covers(E.mid[k, i, j], E.rad[k, i, j], X[i][j])
@@ -199,43 +185,16 @@ def test_observer_rows_grow_steeply_within_narrow_pieces():
             assert _contains(p.Bw, k, Bw)
 
 
-_JUMP_MODEL = textwrap.dedent(
-    '''
-    """Two states, B(v) = [0; 1 + 2 (v > 0.5)] (a jump at v = 0.5), Bw(v) = [v (1 - v); 1]."""
-
-    from __future__ import annotations
-
-    from dataclasses import dataclass
-    from typing import Any
-
-    import casadi as ca
-
-    from qfi_opt.symbolic import parameter
-
-    NAME = "jump"
-    STATES = ("x1", "x2")
-    INPUTS = ("u",)
-    DISTURBANCES = ("w",)
-    WEIGHTS = {"Q": [[1.0, 0.0], [0.0, 1.0]], "R": [[1.0]]}
-
-
-    @dataclass(frozen=True)
-    class Parameters:
-        v: float = parameter(0.0, "1", "parameter")
-
-
-    def f(x: Any, u: Any, w: Any, p: Parameters) -> Any:
-        b = 1.0 + 2.0 * (p.v > 0.5)
-        return ca.vertcat(x[1] + p.v * (1.0 - p.v) * w[0], -x[0] - x[1] + b * u[0] + w[0])
-    '''
-)
-
-
 @pytest.fixture(scope="module")
 def jump_model(tmp_path_factory: pytest.TempPathFactory):
-    path = Path(tmp_path_factory.mktemp("jump")) / "jump.py"
-    path.write_text(_JUMP_MODEL)
-    return load_model(path)
+    """Two states, B(v) = [0; 1 + 2 (v > 0.5)] (a jump at v = 0.5), Bw(v) = [v (1 - v); 1]."""
+    return two_state_model(
+        Path(tmp_path_factory.mktemp("jump")),
+        "jump",
+        "x[1] + v * (1.0 - v) * w[0]",
+        "-x[0] - x[1] + (1.0 + 2.0 * (v > 0.5)) * u[0] + w[0]",
+        1,
+    )
 
 
 def test_a_jump_inside_a_piece_is_enclosed_on_both_sides(jump_model):

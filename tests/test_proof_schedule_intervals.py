@@ -18,6 +18,7 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
+from _schedule import record_levels
 
 from qfi_opt import load_model, schedule
 from qfi_opt.plant import MATCH_RTOL
@@ -111,19 +112,6 @@ def test_an_interval_takes_the_worst_of_its_pieces():
 
 
 # --- the intervals of a real schedule ---------------------------------------------------------------
-def _record_levels(monkeypatch) -> list:
-    levels = []
-    original = iv._prove_level
-
-    def recording(*args, **kwargs):
-        level = original(*args, **kwargs)
-        levels.append(level)
-        return level
-
-    monkeypatch.setattr(iv, "_prove_level", recording)
-    return levels
-
-
 def _bw_norm_covers(level) -> None:
     """||B Kw|| <= ||Bw|| (1 + MATCH_RTOL) for every Bw of the piece's enclosure, exactly (the
     4WS Bw is one column: its 2-norm is largest at the corner of largest magnitudes)."""
@@ -135,7 +123,7 @@ def _bw_norm_covers(level) -> None:
 
 @pytest.mark.parametrize("depth", [0, 8])
 def test_interval_claims_are_the_worst_of_pieces_that_tile_it(monkeypatch, fws, depth):
-    levels = _record_levels(monkeypatch)
+    levels = record_levels(monkeypatch)
     s = schedule(fws, "v", GRID, alpha=0.1, depth=depth)
     assert 1 <= len(levels) <= depth + 1
     for i, c in enumerate(s.intervals):
