@@ -168,7 +168,12 @@ TARGETS: dict[str, Target] = {
     ),
     "certify": Target(
         ("qfi_opt/certify.py",),
-        ("tests/test_proof_certify.py", "tests/test_proof_lmi.py", "tests/test_proof_l1.py"),
+        (
+            "tests/test_proof_certify.py",
+            "tests/test_proof_envelopes.py",
+            "tests/test_proof_lmi.py",
+            "tests/test_proof_l1.py",
+        ),
         mutants=tuple(f"qfi_opt.certify.x_{f}__mutmut_*" for f in _CERTIFY_FUNCTIONS)
         + tuple(f"qfi_opt.certify.x{SEP}{c}{SEP}{m}__mutmut_*" for c, m in _CERTIFY_METHODS),
         constants=(("qfi_opt/certify.py", "_UP"),),
