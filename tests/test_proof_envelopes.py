@@ -119,7 +119,8 @@ def test_state_envelope_with_nearly_equal_fast_or_slow_rates_bounds_the_convolut
     """Rates within 1e-9 relative: t e^{max(b, b0) t} (above the convolution by a relative
     |b - b0| t / 2 at most); beyond, the closed form. A switch decided on the absolute gap
     would evaluate the closed form's cancellation (relative error ~1e-16 / (|b - b0| t)) for a
-    fast loop, or keep the bound t e^{max t} over gaps up to 1e-7 |b0|^2 for a slow one."""
+    fast loop (|b0| > 1), or keep the looser t e^{max t} up to relative gaps 1e-9 / |b0|^2
+    for a slow one."""
     base = _with(_certificate("four_wheel_steering"), M=2.5, M0=1.7, beta0=b0, BKw_norm=3.2)
     base = dataclasses.replace(base, ellipsoid_Q=None)
     x0, e0 = np.array([2.4, -3.2]), np.array([6.0])
