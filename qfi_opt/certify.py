@@ -990,10 +990,10 @@ class Certificate:
         cl = self.closed_loop
         if cl.verified and math.isfinite(self.state_bounds.get("cascade", math.inf)):
             b0, b = cl.beta, self.beta
-            if abs(b - b0) > 1e-9 * abs(b0):
-                phi = (np.exp(b * t) - np.exp(b0 * t)) / (b - b0)
-            else:  # (e^{bt} - e^{b0 t}) / (b - b0) -> t e^{max(b, b0) t} bounds it from above
-                phi = t * np.exp(max(b, b0) * t)
+            # int_0^t e^{b0 (t-s)} e^{b s} ds = e^{m t} (1 - e^{-d t}) / d, m = max(b, b0),
+            # d = |b - b0|: no cancellation at any gap (expm1), no overflow, t e^{m t} at d = 0
+            d = abs(b - b0)
+            phi = np.exp(max(b, b0) * t) * (-np.expm1(-d * t) / d if d > 0 else t)
             transient = cl.M * np.exp(b0 * t) * x0n + cl.M * self.BKw_norm * self.M * e0n * phi
             out = np.minimum(out, self.state_bounds["cascade"] + transient)
         if (

@@ -114,35 +114,32 @@ def _phi_exact(b: float, b0: float, t: float) -> mpmath.mpf:
     return (mpmath.exp(B * T) - mpmath.exp(B0 * T)) / (B - B0)
 
 
-@pytest.mark.parametrize("b0", [-40.0, -0.02])
-def test_state_envelope_with_nearly_equal_fast_or_slow_rates_bounds_the_convolution(b0):
-    """Rates within 1e-9 relative: t e^{max(b, b0) t} (above the convolution by a relative
-    |b - b0| t / 2 at most); beyond, the closed form. A switch decided on the absolute gap
-    would evaluate the closed form's cancellation (relative error ~1e-16 / (|b - b0| t)) for a
-    fast loop (|b0| > 1), or keep the looser t e^{max t} up to relative gaps 1e-9 / |b0|^2
-    for a slow one."""
+@pytest.mark.parametrize("b0", [-40.0, -1.0, -0.3, -0.02])
+def test_state_envelope_with_nearly_equal_fast_or_slow_rates_is_the_convolution(b0):
+    """The coupling term's int_0^t e^{b0 (t-s)} e^{b s} ds at every gap between the rates, from
+    equal to far apart, to a few ulps of the exact value: the closed form
+    (e^{bt} - e^{b0 t}) / (b - b0) would cancel (relative error ~1e-16 / (|b - b0| t), below the
+    curve it bounds by up to ~3e-7 at gaps just over 1e-9), e^{m t} expm1 does not."""
     base = _with(_certificate("four_wheel_steering"), M=2.5, M0=1.7, beta0=b0, BKw_norm=3.2)
     base = dataclasses.replace(base, ellipsoid_Q=None)
     x0, e0 = np.array([2.4, -3.2]), np.array([6.0])
     cl = base.closed_loop
+    rels = (0.0, 1e-11, -1e-11, 1e-9, -1e-9, 2e-9, 5e-9, -5e-9, 3e-10, 1e-6, -1e-6, 0.5, -0.5, 9.0)
     with mpmath.workdps(50):
-        for rel in (0.0, 1e-11, -1e-11, 3e-10, -3e-10, 1e-6, -1e-6):
+        for rel in rels:
             c = dataclasses.replace(base, beta=b0 * (1 + rel))
-            # the bound t e^{max t} within 1e-9, above the convolution by |b - b0| t / 2 at
-            # most; the closed form beyond (its cancellation: ~1e-16 / (|b - b0| t) relative)
-            near = abs(rel) <= 1e-9
-            for tau in (0.4, 1.0, 2.0, 4.0):
+            for tau in (0.4, 1.0, 2.0, 4.0, 40.0):
                 t = tau / abs(b0)
-                tol = 1e-12 if near else 1e-12 + 4 * EPS / abs((c.beta - b0) * t)
                 phi = _phi_exact(c.beta, b0, t)
                 transient = cl.M * mpmath.exp(mpmath.mpf(b0) * t) * 4.0
                 coupling = cl.M * c.BKw_norm * c.M * 6.0 * phi
                 want = float(c.state_bounds["cascade"] + transient + coupling)
-                # the coupling carries a good part of the envelope
-                assert float(coupling) > 0.05 * want, (rel, tau)
                 got = float(c.state_envelope(np.array([t]), x0, e0)[0])
-                slack = abs(rel * b0) * t / 2 if near else 0.0
-                assert want * (1 - tol) <= got <= want * (1 + slack + tol), (rel, tau, got, want)
+                assert got == pytest.approx(want, rel=1e-13), (rel, tau, got, want)
+    # far apart and late: e^{b0 t} underflows while e^{b t} expm1 stays finite
+    c = dataclasses.replace(base, beta=b0 / 40.0)
+    late = c.state_envelope(np.array([2000.0 / abs(b0)]), x0, e0)
+    assert np.isfinite(late).all()
 
 
 # --- state_envelope: the invariant ellipsoid -------------------------------------------------------
