@@ -161,8 +161,28 @@ def _chunk(
         upper = hk * nrm["hull"]
         trap = (0.5 * hk * (nrm["start"] + nrm["end"]) * _UP + terms["rem"]) * _UP
         per_step = np.minimum(upper, trap) * _UP + terms["err"]
-        total = st.total + per_step.sum(axis=1) * (1.0 + (steps + 2) * U * 2)
-    return _State(st.phi, st.eps, total * _UP)
+    return _State(st.phi, st.eps, _add_steps(st.total, per_step))
+
+
+def _add_steps(total: Array, per_step: Array) -> Array:
+    """``total`` plus the sum of each row of ``per_step`` (N, n; nonnegative), rounded up.
+
+    The row is added in index order (``np.add.accumulate``, which numpy defines as that loop;
+    ``sum`` picks its order by memory layout, pairwise along a contiguous axis, so its error
+    bound would be numpy's, not this code's). Each addition of nonnegative numbers rounds to
+    (a + b)(1 + d) with d >= -u / (1 + u), so the float sum s of n terms is at least
+    S / (1 + u)^(n - 1) (S the exact sum; nearly reached when every term after the first is
+    lost to a tie), and s f rounds to at least s f / (1 + u): at least S once f >= (1 + u)^n,
+    and (1 + u)^n <= 1 + n u + (n u)^2 < 1 + 2 (n + 2) u = f for any n < 2^52 (twice what is
+    needed: (n + 4) u of room).
+    The last ``* _UP`` covers the addition to ``total`` and its own rounding
+    ((1 + 8 u) / (1 + u)^2 > 1). Sums and products that underflow are exact or only rounded
+    up here (a subnormal sum of floats is exact; x (1 + 8 u) rounds to x or above).
+    """
+    steps = per_step.shape[1]
+    with np.errstate(all="ignore"):
+        s = np.add.accumulate(per_step, axis=1)[:, -1]
+        return (total + s * (1.0 + (steps + 2) * U * 2)) * _UP
 
 
 def _norm(X: Array) -> float:

@@ -152,3 +152,74 @@ def test_the_eps_recursion_covers_its_roundings(monkeypatch, phi, r, M, eps0):
     got = Fraction(float(out.eps[0]))
     assert got >= want
     assert got <= want * (1 + Fraction(1, 10**14)) + Fraction(1e-290)
+
+
+def _exact_total(total: np.ndarray, per_step: np.ndarray) -> list[Fraction]:
+    """st.total + the sum of each row of per_step, in exact arithmetic."""
+    return [
+        Fraction(float(t)) + sum((Fraction(float(x)) for x in row), Fraction(0))
+        for t, row in zip(total, per_step, strict=True)
+    ]
+
+
+def _lost_to_ties(first: float, n: int) -> np.ndarray:
+    """A row whose float sum in index order loses every term after the first: ``first`` (an
+    even last bit of the significand) and n - 1 terms of half its ulp, each a tie that rounds
+    back to ``first`` (ties to even), so that n - 1 roundings of u are lost, the most that n
+    terms can lose."""
+    half_ulp = math.ulp(first) / 2
+    row = np.array([first] + [half_ulp] * (n - 1))
+    assert float(np.add.accumulate(row)[-1]) == first  # every later term lost
+    return row
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 7, 8, 129, l1.CHUNK])
+def test_the_sum_of_the_steps_covers_every_term_lost_to_rounding(n):
+    # _chunk's total (via _add_steps) against its contract: st.total + the exact sum of the
+    # per-step bounds. Rows built so that the float sum loses the most it can, (n - 1) u of
+    # the exact sum (1 + (n - 1) u for the first row): the sum's allowance 1 + 2 (n + 2) u is
+    # what keeps the total above it; halved, divided out or negated the total falls below
+    # at n = CHUNK. Two rows of different magnitudes, so a sum over both is seen too.
+    per_step = np.stack([_lost_to_ties(1.0, n), _lost_to_ties(0.75 * 2.0**-30, n)])
+    want = _exact_total(np.zeros(2), per_step)
+    assert want[0] == 1 + Fraction(n - 1, 2**53)
+    got = l1._add_steps(np.zeros(2), per_step)
+    for g, w in zip(got, want, strict=True):
+        assert Fraction(float(g)) >= w
+        assert float(g) <= float(w) * (1 + 1e-12)
+
+
+@pytest.mark.parametrize("n", [1, 8, l1.CHUNK])
+def test_the_sum_of_the_steps_covers_its_addition_to_the_total(n):
+    # st.total dominant (the integral so far; each chunk adds less and less): the chunk's sum
+    # is below half an ulp of it (lost) or 1.25 ulp (rounded down to 1), and the last
+    # upward rounding is what keeps the result above the exact total (the sum's allowance only
+    # scales the sum, not what it is added to)
+    total = np.array([1.0, 1.0, 3.0])
+    ulp = 2.0**-52  # of 1
+    per_step = np.zeros((3, n))
+    per_step[0] = 0.25 * ulp / n  # the sum below half an ulp of 1: lost
+    per_step[1, 0] = 1.25 * ulp  # 1 + 1.25 ulp rounds down to 1 + 1 ulp
+    # the last row adds nothing: the total itself
+    want = _exact_total(total, per_step)
+    got = l1._add_steps(total, per_step)
+    for g, w in zip(got, want, strict=True):
+        assert Fraction(float(g)) >= w
+        assert float(g) <= float(w) * (1 + 1e-12)
+
+
+@pytest.mark.parametrize("n", [1, 5, 64, 200])
+def test_the_sum_of_the_steps_covers_random_steps(n):
+    # per-step bounds over many magnitudes (the integrand decays over a chunk), a large last
+    # term among them, and a total of any size: the contract in exact arithmetic, and the
+    # result within the allowances of it
+    rng = np.random.default_rng(n)
+    per_step = np.exp(rng.normal(0.0, 6.0, (6, n))) / 3.0
+    per_step[1, -1] = 1e6  # a step that dominates the chunk (the last one counts too)
+    per_step[2] = np.geomspace(1.0, 1e-12, n) / 7.0  # decaying
+    total = np.array([0.0, 0.1, 1e3, 1e-9, 2.0 / 3.0, 0.0])
+    want = _exact_total(total, per_step)
+    got = l1._add_steps(total, per_step)
+    for g, w in zip(got, want, strict=True):
+        assert Fraction(float(g)) >= w
+        assert float(g) <= float(w) * (1 + 1e-12)
