@@ -176,8 +176,8 @@ def _add_steps(total: Array, per_step: Array) -> Array:
     and (1 + u)^n <= 1 + n u + (n u)^2 < 1 + 2 (n + 2) u = f for any n < 2^52 (twice what is
     needed: (n + 4) u of room).
     The last ``* _UP`` covers the addition to ``total`` and its own rounding
-    ((1 + 8 u) / (1 + u)^2 > 1). Sums and products that underflow are exact or only rounded
-    up here (a subnormal sum of floats is exact; x (1 + 8 u) rounds to x or above).
+    ((1 + 8 u) / (1 + u)^2 > 1). Underflow loses nothing here: a sum of floats that ends
+    subnormal is exact, and a product x (1 + c u), c > 0, never rounds below x.
     """
     steps = per_step.shape[1]
     with np.errstate(all="ignore"):
