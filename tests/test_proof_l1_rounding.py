@@ -5,7 +5,8 @@ of room (verify's gamma factors), and that room hides a final product rounded do
 bounds the proof step receives are the exact values (monkeypatched in l1_bound's namespace:
 the step's own arithmetic is what is tested), on inputs whose float operations round down
 (1/3, sqrt(3)), so each step's result must still be at least the exact quantity, checked in
-Fractions.
+Fractions. The chunk's sum of its per-step bounds (``_add_steps``) is held to its contract the
+same way, on rows built so that the float sum loses the most it can.
 """
 
 from __future__ import annotations
