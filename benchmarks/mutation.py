@@ -236,7 +236,8 @@ TARGETS: dict[str, Target] = {
     ),
     "direction_bound": Target(
         ("qfi_opt/direction_bound.py",),
-        ("tests/test_direction_bound.py",),
+        # test_direction_bound: the rotating response, random plants and certify(tight=True)
+        ("tests/test_proof_direction_bound.py", "tests/test_direction_bound.py"),
     ),
     "plant": Target(
         ("qfi_opt/plant.py",),
