@@ -601,12 +601,11 @@ def test_sup_of_the_jordan_example_is_bounded_within_tolerance(jordan2, tol):
     assert r.upper < 0.95 * jordan2.l1  # the operator-norm bound (int (1 + s) e^{-s}...) is looser
 
 
-@pytest.mark.parametrize("max_splits", [0, 1, 3])
-def test_sup_is_sound_at_any_stop(max_splits):
+def test_sup_is_sound_at_any_stop():
     # three modes, sup = ||(1, 1/2, 1/4)|| = sqrt(21) / 4 at c ~ (1, 1/2, 1/4): a budget too
     # small to converge (or a tolerance of 0) still gives a proven bound
     st = _steps(np.diag([-1.0, -2.0, -4.0]), np.ones((3, 1)), np.eye(3))
-    for tol in (0.0, 1e-9):
+    for max_splits, tol in itertools.product((0, 1, 3), (0.0, 1e-9)):
         r = db.direction_sup(st, tol=tol, max_splits=max_splits)
         assert Fraction(r.upper) ** 2 >= Fraction(21, 16)
         assert not r.converged
@@ -651,8 +650,18 @@ def test_gains_reprove_the_decay_and_reject_optimistic_candidates():
     np.testing.assert_array_equal(db.l1_direction_gains(enc, G, C, boast), got)
     wide = np.vstack([C] * 5)  # 10 outputs
     assert np.isposinf(db.l1_direction_gains(enc, G, wide, honest)).all()
-    ok = db.l1_direction_gains(enc, G, np.vstack([C] * 4), honest)  # 8 = MAX_DIM: bounded
-    assert np.isfinite(ok).all()
+
+
+def test_gains_are_refused_above_max_dim(monkeypatch):
+    # more than MAX_DIM outputs (a box has 2^(p-1) vertices): inf; MAX_DIM itself is bounded
+    # (MAX_DIM lowered to 2 here: the 8-output search is slow)
+    enc = exact(np.diag([-1.0, -2.0])[None])
+    d = cm.decay_bounds(enc, search="full")
+    G = np.ones((2, 1))
+    monkeypatch.setattr(db, "MAX_DIM", 2)
+    got = db.l1_direction_gains(enc, G, np.eye(2), d)
+    assert Fraction(float(got[0])) ** 2 >= Fraction(5, 4)
+    assert np.isposinf(db.l1_direction_gains(enc, G, np.vstack([np.eye(2), [[1.0, 1.0]]]), d))
 
 
 def test_gains_of_one_state_are_its_closed_form():
