@@ -457,12 +457,14 @@ def test_split_halves_cover_the_box():
     a, b = db._split(box)
     assert a.face == b.face == 2
     assert a.lo == box.lo and b.hi == box.hi
-    assert a.hi == (0, 17, 1) and b.lo == (0, 10, 1 - 1)  # the widest side, at its middle
+    assert a.hi == (0, 17, 1) and b.lo == (0, 10, 0)  # the widest side, at its middle
     assert a.hi[1:] == box.hi[1:] and b.lo[1:] == box.lo[1:]
     c, d = db._split(db._Box(0, (10, 5), (13, 9)))  # widths 3, 4: the second
     assert c.hi == (13, 7) and d.lo == (10, 7)
     e, f = db._split(db._Box(0, (10,), (13,)))  # an odd width: halves 1 and 2, no gap
     assert e.hi == f.lo == (11,)
+    g, k = db._split(db._Box(0, (3, 5), (5, 6)))  # width 2: split
+    assert g.hi == (4, 6) and k.lo == (4, 5)
     assert db._split(db._Box(0, (3, 5), (4, 6))) is None  # widths < 2: a point
     assert db._split(db._Box(0, (), ())) is None  # p = 1
 
@@ -664,14 +666,30 @@ def test_gains_are_refused_above_max_dim(monkeypatch):
     assert np.isposinf(db.l1_direction_gains(enc, G, np.vstack([np.eye(2), [[1.0, 1.0]]]), d))
 
 
-def test_gains_of_one_state_are_its_closed_form():
-    # z' = -z + d, y = z: f = |c|, the result min(direction-wise, l1), within 1e-6
-    enc = exact(np.array([[[-1.0]]]))
+@pytest.mark.parametrize("a", [1.0, 100.0])
+def test_gains_of_one_state_are_its_closed_form(a):
+    # z' = -a z + d, y = z: f = |c| / a, within 1e-6 (a = 100: a horizon T = ln(1e4) / 100 < 1)
+    enc = exact(np.array([[[-a]]]))
     d = cm.decay_bounds(enc, search="full")
     one = np.ones((1, 1))
     got = float(db.l1_direction_gains(enc, one, one, d)[0])
-    assert Fraction(got) >= 1
-    assert got <= 1 + 1e-6
+    assert Fraction(got) >= 1 / Fraction(a)
+    assert got <= (1 + 1e-6) / a
+
+
+@pytest.mark.parametrize(("lam", "off"), [(0.5, 1.0), (2.0, 3.0)])
+def test_gains_of_a_jordan_block_within_a_given_tolerance(lam, off):
+    # A = [[-l, o], [0, -l]], G = e_2, C = I: H(s)' c = e^{-l s} (o c_1 s + c_2), so on the
+    # positive quadrant f = o c_1 / l^2 + c_2 / l and sup f = ||(o / l^2, 1 / l)||; with
+    # tol = 1e-2 (passed through: the default 5 % leaves 3.4 % for l = 2) the bound is within
+    # 1 % of it; |beta| != 1 and M > 1 here, so the horizon T = ln(1e4 M) / |beta| matters
+    enc = exact(np.array([[[-lam, off], [0.0, -lam]]]))
+    d = cm.decay_bounds(enc, search="full")
+    assert d.M[0] > 1.2  # (beta = -0.25 for l = 0.5)
+    got = float(db.l1_direction_gains(enc, np.array([[0.0], [1.0]]), np.eye(2), d, tol=1e-2)[0])
+    sup2 = (Fraction(off) / Fraction(lam) ** 2) ** 2 + 1 / Fraction(lam) ** 2
+    assert Fraction(got) ** 2 >= sup2
+    assert got <= (1 + 1e-2) * math.sqrt(sup2) * (1 + 1e-5)
 
 
 def test_gains_with_the_invariant_ellipsoid():
@@ -686,5 +704,5 @@ def test_gains_with_the_invariant_ellipsoid():
     plain = float(db.l1_direction_gains(enc, G, C, d)[0])
     with_q = float(db.l1_direction_gains(enc, G, C, d, Q=ell.Q)[0])
     assert Fraction(with_q) >= Fraction(b) / 2
-    assert with_q <= plain * (1 + 1e-9)
     assert with_q <= b / 2 * (1 + 1e-3)
+    assert with_q < plain * (1 - 1e-4)  # the ellipsoid's tail is used (plain: 6.4e-4 above f)
