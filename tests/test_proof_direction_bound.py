@@ -260,12 +260,17 @@ def _upper_formula(st: db.Steps, raw: dict[str, np.ndarray], y: np.ndarray, tail
     return total
 
 
-def test_upper_against_its_formula():
+@pytest.mark.parametrize("K", [4, 1])
+def test_upper_against_its_formula(K):
     # every term of U (both branches of the min, rem, err, lumped, the plain tail) on
-    # hand-made steps: U >= the formula on the enclosures' worst members, and no looser
+    # hand-made steps: U >= the formula on the enclosures' worst members, and no looser; one
+    # step (K = 1): the final rounding's allowance K + 8 is then what covers the sum
     st, raw = _hand_steps(db.Tail(0.61))
+    if K == 1:
+        one = {k: Enclosure(getattr(st, k).mid[:1], getattr(st, k).rad[:1]) for k in "SEH"}
+        st = dataclasses.replace(st, **one, rem=st.rem[:1], err=st.err[:1])
     rng = np.random.default_rng(1)
-    Y = np.vstack([np.eye(2), rng.normal(size=(20, 2)), [[1e-3, 2e-3], [1e4, -3e4]]])
+    Y = np.vstack([np.eye(2), rng.normal(size=(200, 2)), [[1e-3, 2e-3], [1e4, -3e4]]])
     got = db.upper(st, Y)
     branches = set()
     with mpmath.workprec(300):
@@ -273,11 +278,12 @@ def test_upper_against_its_formula():
             want = _upper_formula(st, raw, y, mpf(st.tail.op) * _norm(y))
             assert mpf(float(got[b])) >= want
             assert mpf(float(got[b])) <= want * (1 + mpf(ROUND_RTOL))
-            for k in range(4):
+            for k in range(K if b < 30 else 0):
                 n = {x: _worst_norm(raw[x][k], raw["r" + x][k], y) for x in "SEH"}
                 trap = mpf(st.h) / 2 * (n["S"] + n["E"]) + mpf(st.rem[k]) * _norm(y)
                 branches.add((k, bool(mpf(st.h) * n["H"] < trap)))
-    assert {(0, True), (1, True), (2, False), (3, False)} <= branches  # both branches decide
+    if K == 4:
+        assert {(0, True), (1, True), (2, False), (3, False)} <= branches  # both decide
     # non-finite terms: inf, not nan
     # (an inf rem alone is not: the hull branch of the min is a bound too)
     bad = dataclasses.replace(st, err=np.array([np.inf, 0.05, 0.4, 0.9]))
