@@ -344,6 +344,28 @@ def test_tail_upper_against_its_formula():
         assert plain[b] <= op * ny[b] * (1 + ROUND_RTOL)
 
 
+def test_tail_upper_covers_the_rounding_of_the_quadratic_form():
+    # R = [[a, a - d], [a - d, a]] exactly (radius 0, entries ~ 3e3), y near (1, -1): y' R y is
+    # ~ 1e-6 of |y|' |R| |y|, so its float value is off by far more than its roundings'
+    # relative size; the allowance gamma(2 p + 2) |R.mid| is what covers it
+    a, d = 3000.0 + 1.0 / 3.0, 1e-3
+    R = np.array([[a, a - d], [a - d, a]])
+    rng = np.random.default_rng(15)
+    Y = np.column_stack([np.ones(200), -1.0 + rng.uniform(-1e-4, 1e-4, 200)])
+    ny = np.linalg.norm(Y, axis=1) * (1 + 1e-15)
+    got = db.tail_upper(db.Tail(1e6, Enclosure(R, np.zeros((2, 2))), 0.0), Y, ny)
+    below = 0
+    with mpmath.workprec(300):
+        for b, y in enumerate(Y):
+            m = [mpf(float(v)) for v in y]
+            quad = mpmath.fsum(
+                m[i] * mpf(float(R[i, j])) * m[j] for i in range(2) for j in range(2)
+            )
+            assert mpf(float(got[b])) >= mpmath.sqrt(quad)
+            below += mpf(float(y @ R @ y)) < quad
+    assert below > 0  # the float quadratic form does fall below
+
+
 def test_tail_largest_is_the_worst_unit_direction():
     # R = diag(4, 1) (+ radius), err = 0.5: the worst unit y gives sqrt(4 + rad) + 0.5; op
     # decides when smaller; without R, op
