@@ -232,6 +232,37 @@ def test_row_norms_bound_the_worst_member():
                 assert mpf(float(got[b, k])) <= want * (1 + mpf(1e-13)) + mpf(1e-150)
 
 
+@pytest.mark.parametrize("q", [1, 2, 3])
+def test_row_norms_cover_their_own_roundings(q):
+    # one output (p = 1, y = 1: y' mid is exact, and _radius adds only u |mid|): the roundings of
+    # the squares, their sum and the square root are what the (q + 4) allowance covers
+    rng = np.random.default_rng(20 + q)
+    K = 2000
+    mid = rng.uniform(0.5, 2.0, size=(K, 1, q))
+    enc = db._radius(Enclosure(mid, np.zeros_like(mid)), 1)
+    y = np.ones((1, 1))
+    got = db._row_norms(db._flat(enc), q, y, y)[0]
+    for k in range(K):
+        exact_sq = sum(Fraction(float(v)) ** 2 for v in mid[k, 0])
+        assert Fraction(float(got[k])) ** 2 >= exact_sq
+
+
+def test_row_norms_cover_underflow():
+    # y of size 1e-170: the squares of y' X_k (~1e-170) underflow to 0, and only the additive
+    # sqrt(q) 2^-530 keeps the bound above the norm (TINY = 1e-290 is far too small)
+    rng = np.random.default_rng(21)
+    K, p, q = 5, 2, 3
+    mid = rng.uniform(0.5, 2.0, size=(K, p, q))
+    enc = db._radius(Enclosure(mid, np.zeros_like(mid)), p)
+    y = np.array([[1e-170, 3e-171]])
+    got = db._row_norms(db._flat(enc), q, y, np.abs(y))[0]
+    assert float(np.square(y @ mid[0]).sum()) == 0.0  # the squares do underflow
+    with mpmath.workprec(300):
+        for k in range(K):
+            assert mpf(float(got[k])) >= _worst_norm(mid[k], np.zeros((p, q)), y[0])
+    assert (got <= 1e-150).all()
+
+
 def _hand_steps(tail: db.Tail) -> tuple[db.Steps, dict[str, np.ndarray]]:
     """Steps of K = 4, p = 2, q = 2 with every term significant: the hull branch decides for
     steps 0 and 1 (a small H), the trapezoid for 2 and 3 (a large H); rem and err of the size of
