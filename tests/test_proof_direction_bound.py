@@ -429,6 +429,8 @@ def test_ellipsoid_tail_against_its_specification():
     assert db._ellipsoid_tail(st, C, M, None, 7.0) == db.Tail(7.0)
     assert db._ellipsoid_tail(st, C, M, np.full((n, n), np.nan), 7.0) == db.Tail(7.0)
     assert db._ellipsoid_tail(st, C, M, Q * np.inf, 7.0) == db.Tail(7.0)
+    # a finite Q whose C Phi Q Phi' C' overflows: the plain tail too
+    assert db._ellipsoid_tail(st, C, M, 1e308 * np.eye(n), 7.0) == db.Tail(7.0)
 
 
 def _parts(rng, K: int, p: int, q: int) -> dict[str, Enclosure]:
@@ -464,7 +466,7 @@ def test_lump_keeps_the_large_steps_and_bounds_the_rest():
     # the steps adding up to at most LUMP_RTOL of l1 are lumped, the others kept in order with
     # radii raised by _radius; lumped + kept = all, l1 >= sum + tail.op
     rng = np.random.default_rng(4)
-    K, p, q, h = 400, 2, 3, 0.05
+    K, p, q, h = 400, 3, 2, 0.05  # q < p: the radii's gamma(p) is the outputs' count
     parts = _parts(rng, K, p, q)
     decay = np.exp(-np.arange(K) / 20.0)
     for k in ("start", "end", "hull"):
