@@ -767,3 +767,15 @@ def test_gains_with_the_invariant_ellipsoid():
     assert Fraction(with_q) >= Fraction(b) / 2
     assert with_q <= b / 2 * (1 + 1e-3)
     assert with_q < plain * (1 - 1e-4)  # the ellipsoid's tail is used (plain: 6.4e-4 above f)
+
+
+def test_sup_stops_soundly_when_the_boxes_are_points(monkeypatch, diag2):
+    # box coordinates over 2^3 (DEPTH lowered): with tol = 0 the boxes are split down to
+    # width 1, where they cannot be split; the search then stops with every box kept, and the
+    # bound over them is still above sup f = sqrt(5) / 2 (and near it: the boxes are small)
+    monkeypatch.setattr(db, "DEPTH", 3)
+    r = db.direction_sup(diag2, tol=0.0)
+    assert not r.converged
+    assert 0 < r.splits < db.MAX_SPLITS
+    assert Fraction(r.upper) ** 2 >= Fraction(5, 4)
+    assert r.upper <= math.sqrt(5) / 2 * 1.05
