@@ -779,3 +779,17 @@ def test_sup_stops_soundly_when_the_boxes_are_points(monkeypatch, diag2):
     assert 0 < r.splits < db.MAX_SPLITS
     assert Fraction(r.upper) ** 2 >= Fraction(5, 4)
     assert r.upper <= math.sqrt(5) / 2 * 1.05
+
+
+@pytest.mark.parametrize("T", [-1.0, 0.0])
+def test_step_enclosures_refuse_a_horizon_that_is_not_positive(T):
+    # h = T / steps <= 0 must not run: negative steps make the sums negative and exp(A h)
+    # grow (step_enclosures is public; l1_direction_gains passes T > 0); T = 0 may instead
+    # give the tail from t = 0, itself a bound
+    A = exact(np.array([[[-1.0]]]))
+    one = np.ones((1, 1))
+    st = db.step_enclosures(A, one, one, 1.0, -1.0, np.ones((1, 1)), T, steps=100, max_steps=400)
+    if T < 0:
+        assert st is None
+    elif st is not None:
+        assert Fraction(float(db.upper(st, one)[0])) >= 1
