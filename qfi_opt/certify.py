@@ -58,6 +58,7 @@ __all__ = [
     "decay_bounds",
     "lyapunov_many",
     "verify_decay",
+    "verify_ellipsoid",
 ]
 
 if TYPE_CHECKING:
@@ -606,6 +607,30 @@ def ellipsoid_bounds(
     return Ellipsoids(gain, Q_all, rate)
 
 
+def verify_ellipsoid(A: Enclosure, G: Array, Q: Array, lam: Array) -> NDArray[np.bool_]:
+    """True where the ellipsoid {z' Q^-1 z <= 1} is proven to hold the reachable set of
+    z' = A z + G d, ||d|| <= 1, from z(0) = 0, for every A of the (stacked) enclosure: Q > 0 and
+    -[[A Q + Q A' + lam Q, G], [G', -lam I]] > 0, proven in interval arithmetic (by Schur's
+    complement A'P + P A + lam P + P G G' P / lam < 0 for P = Q^-1, so V = z' P z has
+    V' <= lam (||d||^2 - V) <= lam (1 - V) and V(t) <= 1 - e^{-lam t} from V(0) = 0); False where
+    Q or lam is not finite or lam <= 0."""
+    K, nz, _ = A.mid.shape
+    nw = G.shape[-1]
+    lam = np.asarray(lam, dtype=np.float64).reshape(K)
+    good = np.isfinite(Q).all(axis=(1, 2)) & np.isfinite(lam) & (lam > 0)
+    Q = np.where(good[:, None, None], Q, 0.0)
+    lam = np.where(good, lam, 1.0)
+    Qe = exact(Q)
+    AQ = A @ Qe
+    top = AQ + AQ.T + Qe.scale(lam)
+    mid = np.zeros((K, nz + nw, nz + nw))
+    rad = np.zeros_like(mid)
+    mid[:, :nz, :nz], rad[:, :nz, :nz] = top.mid, top.rad
+    mid[:, :nz, nz:], mid[:, nz:, :nz] = G, np.swapaxes(G, -1, -2)
+    mid[:, nz:, nz:] = -lam[:, None, None] * np.eye(nw)
+    return good & is_positive_definite(Enclosure(-mid, rad)) & (min_eig_lower(Q) > 0)
+
+
 def _ellipsoid_bounds(Acl: Enclosure, n: int, search: Search, lam: Array | None) -> Ellipsoids:
     """The search and proof of :func:`ellipsoid_bounds` in the given coordinates."""
     N, nz, _ = Acl.mid.shape
@@ -653,16 +678,7 @@ def _ellipsoid_bounds(Acl: Enclosure, n: int, search: Search, lam: Array | None)
         Q = Q_best[idx] if eps == _ELLIPSOID_EPS[0] else ellipsoid_Q(A.mid, lam, n, eps)
         if not np.all(np.isfinite(Q)):
             Q = np.where(np.isfinite(Q), Q, 0.0)
-        Qe = exact(Q)
-        AQ = A @ Qe
-        top = AQ + AQ.T + Qe.scale(lam)
-        K = idx.size
-        mid = np.zeros((K, nz + nw, nz + nw))
-        rad = np.zeros_like(mid)
-        mid[:, :nz, :nz], rad[:, :nz, :nz] = top.mid, top.rad
-        mid[:, :nz, nz:], mid[:, nz:, :nz] = G, G.T
-        mid[:, nz:, nz:] = -lam[:, None, None] * np.eye(nw)
-        proven = is_positive_definite(Enclosure(-mid, rad)) & (min_eig_lower(Q) > 0)
+        proven = verify_ellipsoid(A, G, Q, lam)
         bound = np.sqrt(np.maximum(max_eig_upper(Q[:, :n, :n]), 0.0)) * UP
         gain[idx[proven]] = bound[proven]
         Q_best[idx[proven]] = Q[proven]
@@ -865,8 +881,7 @@ def certify_arrays(
         )
     gains = {k: np.full(N, np.inf) for k in ("err_l1", "state_l1", "err_dir", "state_dir")}
     if tight:
-        Q = np.where(np.isfinite(ell.gain)[:, None, None], ell.Q, np.nan)
-        gains = _tight_gains(F, Acl, obs, n, search, Q)
+        gains = _tight_gains(F, Acl, obs, n, search, ell)
     return CertificateArrays(
         obs,
         cl,
@@ -884,12 +899,12 @@ def certify_arrays(
 
 
 def _tight_gains(
-    F: Enclosure, Acl: Enclosure, obs: DecayBounds, n: int, search: Search, Q: Array
+    F: Enclosure, Acl: Enclosure, obs: DecayBounds, n: int, search: Search, ell: Ellipsoids
 ) -> dict[str, Array]:
     """The L1 gains of :func:`l1_gains` and their direction-wise refinements
     (:func:`qfi_opt.direction_bound.l1_direction_gains`) for the error (eq. (5): F = -L Bw,
     G = -I, C = I) and the state of the closed loop (15) (z = [x; e], G = [0; -I], C = [I, 0];
-    Q its proven invariant ellipsoids, NaN where none, for the direction-wise tail)."""
+    ell its invariant ellipsoids with their rates, for the direction-wise tail, where proven)."""
     from .direction_bound import l1_direction_gains
 
     nw = F.mid.shape[1]
@@ -904,7 +919,7 @@ def _tight_gains(
         "err_l1": l1_gains(F, -eye_w, eye_w, obs),
         "state_l1": l1_gains(Acl, G, C, cl_z),
         "err_dir": err_dir,
-        "state_dir": l1_direction_gains(Acl, G, C, cl_z, Q=Q),
+        "state_dir": l1_direction_gains(Acl, G, C, cl_z, Q=ell.Q, lam=ell.rate),
     }
 
 

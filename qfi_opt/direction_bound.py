@@ -449,20 +449,25 @@ def l1_direction_gains(
     *,
     tol: float = TOL,
     Q: Array | None = None,
+    lam: Array | None = None,
 ) -> Array:
     """Proven upper bounds on sup_{||c|| = 1} int_0^inf ||G' exp(A' s) C' c|| ds for each A of
     the stack (the reachable worst case of ||C z|| for z' = A z + G d, ||d|| <= 1): never above
     the operator-norm L1 bound of the same steps. The decay certificate is re-proven from its P
     (:func:`qfi_opt.certify.verify_decay`) as in :func:`qfi_opt.certify.l1_gains`; inf where
-    that fails, where C has more than MAX_DIM rows, or where the steps are not finite. ``Q``:
-    proven invariant ellipsoids of z' = A z + G d, ||d|| <= 1 (stack; non-finite where none),
-    for the tail (:func:`_ellipsoid_tail`)."""
-    from .certify import L1_MAX_STEPS, L1_STEPS, verify_decay
+    that fails, where C has more than MAX_DIM rows, or where the steps are not finite. ``Q``,
+    ``lam``: invariant ellipsoids of z' = A z + G d, ||d|| <= 1, with their rates (stacks), for
+    the tail (:func:`_ellipsoid_tail`); each re-proven first
+    (:func:`qfi_opt.certify.verify_ellipsoid`), and not used where that fails."""
+    from .certify import L1_MAX_STEPS, L1_STEPS, verify_decay, verify_ellipsoid
 
     out = np.full(A.mid.shape[0], math.inf)
     if C.shape[0] > MAX_DIM:
         return out
     decay = verify_decay(A, decay.P, "L1 tail")
+    if Q is not None:
+        given = np.full(A.mid.shape[0], np.nan) if lam is None else lam
+        Q = np.where(verify_ellipsoid(A, G, Q, given)[:, None, None], Q, np.nan)
     with np.errstate(all="ignore"):
         T_all = np.log(1e4 * decay.M) / np.abs(decay.beta)
     ok = decay.verified & (decay.beta < 0) & np.isfinite(T_all) & (T_all > 0)
