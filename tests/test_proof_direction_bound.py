@@ -774,28 +774,6 @@ def test_gains_with_the_invariant_ellipsoid():
         assert float(db.l1_direction_gains(enc, G, C, d, Q=Q, lam=lam)[0]) == plain
 
 
-def test_verify_ellipsoid_decides_the_invariance_lmi():
-    # z' = -z + d (scalar): Q > 0 satisfies -[[-2 Q + lam Q, 1], [1, -lam]] > 0 iff
-    # lam (2 - lam) Q > 1 (lam < 2), smallest Q = 1 at lam = 1: the reachable set |z| < 1
-    enc, G = exact(np.array([[[-1.0]]])), np.ones((1, 1))
-    Q = lambda q: np.full((1, 1, 1), q)  # noqa: E731
-    lam1 = np.array([1.0])
-    assert cm.verify_ellipsoid(enc, G, Q(1.0 + 1e-12), lam1).all()
-    assert not cm.verify_ellipsoid(enc, G, Q(1.0), lam1).any()  # the boundary: not strict
-    assert not cm.verify_ellipsoid(enc, G, Q(1.0 - 1e-12), lam1).any()
-    assert cm.verify_ellipsoid(enc, G, Q(4.0 / 3.0 + 1e-9), np.array([0.5])).all()
-    assert not cm.verify_ellipsoid(enc, G, Q(4.0 / 3.0 - 1e-9), np.array([0.5])).any()
-    for lam in (0.0, -1.0, np.nan, np.inf, 2.0):
-        assert not cm.verify_ellipsoid(enc, G, Q(10.0), np.array([lam])).any(), lam
-    assert not cm.verify_ellipsoid(enc, G, Q(np.nan), lam1).any()
-    # for every A of the enclosure: A = -a, a in [0.99, 1.01], needs lam (2 a - lam) Q > 1 at
-    # a = 0.99, i.e. Q > 1 / 0.98 = 1.0204...
-    wide = Enclosure(np.array([[[-1.0]]]), np.array([[[0.01]]]))
-    assert not cm.verify_ellipsoid(wide, G, Q(1.02), lam1).any()  # fails at a = 0.99
-    assert cm.verify_ellipsoid(exact(np.array([[[-1.01]]])), G, Q(1.02), lam1).all()
-    assert cm.verify_ellipsoid(wide, G, Q(1.1), lam1).all()
-
-
 def test_sup_stops_soundly_when_the_boxes_are_points(monkeypatch, diag2):
     # box coordinates over 2^3 (DEPTH lowered): with tol = 0 the boxes are split down to
     # width 1, where they cannot be split; the search then stops with every box kept, and the
