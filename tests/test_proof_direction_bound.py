@@ -397,6 +397,34 @@ def test_tail_upper_covers_the_rounding_of_the_quadratic_form():
     assert below > 0  # the float quadratic form does fall below
 
 
+def test_tail_upper_covers_the_worst_rounding_of_the_quadratic_form():
+    # p = 3, R = [[r0, r1, x], [x, x, 0], [x, x, 0]] (radius 0), y = (y0, y1, 1): y0 = 1 + 2^-26,
+    # y1 = fl(1 + 2^-26 / 3), r0 = 1 + 2^-27 - 2^-52, r1 = -(1 + 2^-27 + 2^-52), x = u (1 - 2^-20).
+    # Built for the order numpy 2.4.6 with OpenBLAS (Haswell dgemm) uses: Y @ R is
+    # z_j = fma(y2, R_2j, fma(y1, R_1j, fl(y0 R_0j))) and einsum's sum (t_0 + t_2) + t_1,
+    # t_j = fl(z_j y_j). Each of the 9 roundings then loses nearly u, half an ulp in [1, 2), the
+    # same way: y0 r0 = 1 + 2^-26 + 2^-27 - u - 2^-78 rounds down and y0 r1 away from 0 (by
+    # u - 2^-78), the terms ~x of z_0 and z_1 are lost (|z_0| falls, |z_1| rises), t_0 rounds
+    # down and |t_1| up (y1's mantissa 0x1555555 puts y1 z_1 just past a midpoint), t_2 =
+    # fl(y0 x) < u is lost in t_0 + t_2, and t_0 + t_1 ~ 1e-8 is exact (Sterbenz). So fl(y' R y)
+    # is 9 u (1 - 6e-7) = 4.5 u |y|' |R| |y| below y' R y: more than the 4 u |y|' |R| |y| that
+    # gamma(2p - 2) would allow (and 2.7 u for gamma(2/p + 2)), within the 8 u of gamma(2p + 2).
+    # (In this order about 1.5 p u |y|' |R| |y| is reachable, 2p - 2 only for p < 4; at p = 2,
+    # 3 u = (2/p + 2) u.) Another build may not line the roundings up; the bound holds anyway.
+    y0, y1, x = 1 + 2.0**-26, 1 + 2.0**-26 / 3, 2.0**-53 - 2.0**-73
+    R = np.array([[1 + 2.0**-27 - 2.0**-52, -(1 + 2.0**-27 + 2.0**-52), x], [x, x, 0], [x, x, 0]])
+    y = np.array([y0, y1, 1.0])
+    Y = np.array([y, -y, y * 2.0**-20, y * 2.0**20])  # the sign and powers of 2 change nothing
+    ny = np.linalg.norm(Y, axis=1) * (1 + 1e-15)
+    got = db.tail_upper(db.Tail(1e300, Enclosure(R, np.zeros((3, 3))), 0.0), Y, ny)
+    for b, row in enumerate(Y):
+        v = [Fraction(c) for c in row]
+        quad = sum(
+            v[i] * Fraction(R[i, j]) * v[j] for i, j in itertools.product(range(3), repeat=2)
+        )
+        assert quad > 0 and Fraction(float(got[b])) ** 2 >= quad
+
+
 def test_tail_largest_is_the_worst_unit_direction():
     # R = diag(4, 1) (+ radius), err = 0.5: the worst unit y gives sqrt(4 + rad) + 0.5; op
     # decides when smaller; without R, op
