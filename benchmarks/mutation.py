@@ -89,6 +89,7 @@ _CERTIFY_FUNCTIONS = (
     "ellipsoid_Q",
     "ellipsoid_bounds",
     "_ellipsoid_bounds",
+    "verify_ellipsoid",
     # the L1 bounds
     "_inf_norm_upper",
     "_expm_step",
