@@ -1256,3 +1256,15 @@ def test_verify_ellipsoid_decides_the_invariance_lmi():
     assert not cm.verify_ellipsoid(wide, G, Q(1.02), lam1).any()  # fails at a = 0.99
     assert cm.verify_ellipsoid(exact(np.array([[[-1.01]]])), G, Q(1.02), lam1).all()
     assert cm.verify_ellipsoid(wide, G, Q(1.1), lam1).all()
+
+
+def test_ratio_is_m_over_abs_beta_only_where_proven_and_decaying():
+    # M / |beta| bounds int_0^inf ||exp(F t)|| dt only for a verified beta < 0; anything else
+    # (unverified, beta = 0, beta > 0) is inf, for one bound and for each instance of a stack
+    cases = [(2.0, -0.5, True), (2.0, -0.5, False), (2.0, 0.0, True), (2.0, 0.5, True)]
+    one = [cm.DecayBound(M, b, np.eye(1), 0.0, 1.0, ok, "test").ratio for M, b, ok in cases]
+    assert one == [4.0, math.inf, math.inf, math.inf]
+    M, beta, ok = (np.array(v) for v in zip(*cases, strict=True))
+    stack = cm.DecayBounds(M, beta, np.ones((4, 1, 1)), np.zeros(4), np.ones(4), ok, ("t",) * 4)
+    assert stack.ratio.tolist() == one
+    assert [stack.at(k).ratio for k in range(4)] == one
