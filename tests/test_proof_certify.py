@@ -1268,3 +1268,22 @@ def test_ratio_is_m_over_abs_beta_only_where_proven_and_decaying():
     stack = cm.DecayBounds(M, beta, np.ones((4, 1, 1)), np.zeros(4), np.ones(4), ok, ("t",) * 4)
     assert stack.ratio.tolist() == one
     assert [stack.at(k).ratio for k in range(4)] == one
+
+
+def test_a_certificate_is_verified_only_when_both_decay_bounds_are():
+    # example 5.1 (a = 1, b = 4, bw = 1) with a gain replaced: K = (0.5 - a) / b puts A + B K
+    # at +0.5, L = -0.5 / bw puts -L Bw at +0.5. The certificate then claims nothing it has not
+    # proven: the error bound alpha M / |beta| = 0.1 / 0.25 = 0.4 of the intact observer stands,
+    # the state bound is inf, and the whole is not verified, with a note naming the failure
+    d = DESIGNS["example 5.1"]
+    p = d.plant
+    assert certify(d, alpha=0.1).verified
+    bad_k = certify(dataclasses.replace(d, K=(0.5 - p.A) / p.B), alpha=0.1)
+    assert bad_k.observer.verified and not bad_k.closed_loop.verified and not bad_k.verified
+    assert Fraction(bad_k.error_bound) >= Fraction(4, 10) and bad_k.error_bound <= 0.4 * (1 + 1e-8)
+    assert bad_k.state_bound == math.inf
+    assert "no (M0, beta0) of A + B K verified" in bad_k.notes
+    bad_l = certify(dataclasses.replace(d, L=-0.5 / p.Bw), alpha=0.1)
+    assert bad_l.closed_loop.verified and not bad_l.observer.verified and not bad_l.verified
+    assert bad_l.error_bound == math.inf and bad_l.state_bound == math.inf
+    assert "no (M, beta) of -L Bw verified" in bad_l.notes
