@@ -13,6 +13,7 @@ import pytest
 import scipy.integrate
 import scipy.linalg
 import scipy.optimize
+from _direction import steps as _steps
 
 from qfi_opt import direction_bound as db
 from qfi_opt.verify import Enclosure
@@ -21,20 +22,6 @@ cm = importlib.import_module("qfi_opt.certify")
 
 #: Relative slack for the float reference values (quadrature to ~1e-10, scans refined).
 REF_RTOL = 1e-7
-
-
-def _steps(A, G, C, rad: float = 0.0, max_steps: int = cm.L1_MAX_STEPS) -> db.Steps:
-    """The step enclosures of C exp(A s) G for A +- rad (entrywise), with A's decay proven."""
-    Ae = Enclosure(np.asarray(A, float)[None], np.full((1, *np.shape(A)), rad))
-    dec = cm.verify_decay(Ae, cm.decay_bounds(Ae).P)
-    assert dec.verified[0]
-    T = float(np.log(1e4 * dec.M[0]) / abs(dec.beta[0]))
-    st = db.step_enclosures(
-        Ae, np.asarray(C, float), np.asarray(G, float), float(dec.M[0]), float(dec.beta[0]),
-        dec.P[0], T, steps=cm.L1_STEPS, max_steps=max_steps,
-    )  # fmt: skip
-    assert st is not None
-    return st
 
 
 # --- a diagonal system: f(c) = sum_i |c_i| / a_i for same-sign c, sup = ||1 / a|| -----------

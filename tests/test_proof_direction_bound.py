@@ -23,6 +23,7 @@ from fractions import Fraction
 import mpmath
 import numpy as np
 import pytest
+from _direction import steps as _steps
 
 from qfi_opt import direction_bound as db
 from qfi_opt.l1_bound import _State
@@ -34,20 +35,6 @@ cm = importlib.import_module("qfi_opt.certify")
 ROUND_RTOL = 1e-12
 
 mpf = mpmath.mpf
-
-
-def _steps(A, G, C, rad: float = 0.0, max_steps: int = cm.L1_MAX_STEPS, Q=None) -> db.Steps:
-    """The step enclosures of C exp(A s) G for A +- rad, with A's decay proven (as certify)."""
-    Ae = Enclosure(np.asarray(A, float)[None], np.full((1, *np.shape(A)), rad))
-    dec = cm.verify_decay(Ae, cm.decay_bounds(Ae).P)
-    assert dec.verified[0]
-    T = float(np.log(1e4 * dec.M[0]) / abs(dec.beta[0]))
-    st = db.step_enclosures(
-        Ae, np.asarray(C, float), np.asarray(G, float), float(dec.M[0]), float(dec.beta[0]),
-        dec.P[0], T, steps=cm.L1_STEPS, max_steps=max_steps, Q=Q,
-    )  # fmt: skip
-    assert st is not None
-    return st
 
 
 def _f_diag(c1: float, c2: float) -> Fraction:
