@@ -195,6 +195,9 @@ def test_the_time_varying_bound_gain_is_rounded_up_exactly():
         )
         assert math.isinf(refused.bound_gain)
     assert down > 20
+    for beta in (0.0, 0.5):  # verified, but not decaying: no gain
+        flat = tv_module.TimeVaryingCertificate(True, 2.0, beta, np.eye(3), None, "x")
+        assert math.isinf(flat.bound_gain)
 
 
 def test_the_range_is_certified_only_when_every_point_interval_and_car_is(fws):
