@@ -484,3 +484,16 @@ def test_vertex_ellipsoid_lmi_is_the_lyapunov_optimum(error):
         assert np.linalg.eigvalsh(S)[-1] <= 1e-6
         ref = _two_input_lyapunov(Fk, G1, G2, lam, sk)
         assert res.values["t"][0] >= np.linalg.eigvalsh(ref[rows, rows])[-1] * (1 - 1e-6)
+
+
+def test_observer_gain_bound_is_imposed_with_several_disturbances():
+    # Bw = [I; 0] with nw = 2 (the PSD form of ||Z|| <= t, not the cone of nw = 1):
+    # sym(Z Bw) >= decay P + delta I >= (decay + delta) I gives ||Z|| >= decay + delta, reached
+    # by P = I, Z = L = (decay + delta) [I, 0]; so ||L|| <= 1.1 decay is met and 0.9 decay is not
+    Bw = np.vstack([np.eye(2), np.zeros((1, 2))])
+    decay = 0.5
+    L, stats = lmi.observer_gain_lmi(Bw, decay, max_norm=1.1 * decay)
+    assert stats.status == "Solved"
+    np.testing.assert_allclose(L, decay * np.eye(2, 3), atol=1e-5)
+    with pytest.raises(qfi_opt.InfeasibleError, match=r"decay 0\.5, \|\|L\|\| <= 0\.45\)"):
+        lmi.observer_gain_lmi(Bw, decay, max_norm=0.9 * decay)
