@@ -191,3 +191,38 @@ def test_signal_names_default_and_checked():
         LinearPlant(-np.eye(2), [[1.0], [0.0]], [[1.0], [0.0]], state_names=("a",))
     with pytest.raises(InputError, match=r"input_names must be distinct"):
         LinearPlant(-np.eye(2), np.eye(2), [[1.0], [0.0]], input_names=("u", "u"))
+
+
+def test_as_matrix_reads_numbers_columns_and_rows():
+    from qfi_opt.plant import as_matrix
+
+    assert as_matrix(2, "x", (1, 1)).tolist() == [[2.0]]
+    assert as_matrix([1, 2, 3], "x0", (3, 1)).tolist() == [[1.0], [2.0], [3.0]]  # a column
+    assert as_matrix([1, 2, 3], "x0", (None, 1)).tolist() == [[1.0], [2.0], [3.0]]
+    assert as_matrix([1, 2, 3], "K", (1, 3)).tolist() == [[1.0, 2.0, 3.0]]  # a row
+    assert as_matrix([[1, 2]], "K", (1, None)).dtype == np.float64
+    with pytest.raises(InputError, match=r"^K must be a 2-D matrix; got an array of shape \(3,\)"):
+        as_matrix([1, 2, 3], "K", (3, 3))  # a flat list is neither a column nor a row here
+    with pytest.raises(InputError, match=r"^K has shape \(1, 3\); expected \(3, any\)"):
+        as_matrix([[1, 2, 3]], "K", (3, None))
+
+
+def test_plant_keeps_its_own_copy_of_the_parameters_and_names_each_input_in_errors():
+    params = {"v": 30.0}
+    p = LinearPlant(-np.eye(2), np.eye(2), np.eye(2), parameters=params)
+    params["v"] = 5.0
+    assert p.parameters == {"v": 30.0} and isinstance(p.parameters, dict)
+    with pytest.raises(InputError, match=r"^B must be a matrix of numbers; got the text"):
+        LinearPlant(-np.eye(2), "1 0", [1, 0])
+    with pytest.raises(InputError, match=r"^B is a flat list of 3 numbers; .* single input and"):
+        LinearPlant(-np.eye(2), [1, 2, 3], [1, 0])
+
+
+def test_matching_residual_is_relative_to_the_spectral_norm_of_bw():
+    # B = e1, Bw = [[1, 0], [2, 0], [0, 2]]: Kw = -(1, 0), B Kw + Bw = [[0, 0], [2, 0], [0, 2]]
+    # with ||.||_2 = 2 (Frobenius 2 sqrt 2), ||Bw||_2 = sqrt 5 (Frobenius 3): residual 2 / sqrt 5
+    B = np.array([[1.0], [0.0], [0.0]])
+    Bw = np.array([[1.0, 0.0], [2.0, 0.0], [0.0, 2.0]])
+    Kw, residual = matching_gain(LinearPlant(-np.eye(3), B, Bw))
+    np.testing.assert_allclose(Kw, [[-1.0, 0.0]], rtol=CLOSED_FORM_RTOL)
+    assert residual == pytest.approx(2 / math.sqrt(5), rel=CLOSED_FORM_RTOL)
