@@ -141,6 +141,16 @@ _LMI_FUNCTIONS = (
     "vertex_decay_lmi",
     "vertex_ellipsoid_lmi",
 )
+_PLANT_FUNCTIONS = (
+    # the assumption checks, then the input checks
+    "check_stabilizable",
+    "_balanced_pair",
+    "_unit_columns",
+    "check_matching",
+    "as_matrix",
+    "_flat_column",
+    "matching_gain",
+)
 _SDP_FUNCTIONS = ("_cone_rows", "soc_transform", "small_psd_as_soc", "run_clarabel")
 _SDP_METHODS = tuple(
     ("BatchSDP", m)
@@ -249,9 +259,9 @@ TARGETS: dict[str, Target] = {
     "plant": Target(
         ("qfi_opt/plant.py",),
         ("tests/test_proof_plant.py", "tests/test_plant.py"),
-        mutants=tuple(
-            f"qfi_opt.plant.x_{f}__mutmut_*"
-            for f in ("check_stabilizable", "_balanced_pair", "_unit_columns", "check_matching")
+        mutants=(
+            *(f"qfi_opt.plant.x_{f}__mutmut_*" for f in _PLANT_FUNCTIONS),
+            f"qfi_opt.plant.x{SEP}LinearPlant{SEP}__post_init____mutmut_*",
         ),
         constants=(("qfi_opt/plant.py", "BALANCE_SWEEPS"),),
     ),
