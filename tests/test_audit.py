@@ -165,48 +165,20 @@ def test_a_jump_in_the_model_is_not_certified_across(tmp_path: Path) -> None:
             assert not sched.certified
 
 
-_ZERO_BW_MODEL = textwrap.dedent(
-    '''
-    """B(v) invertible, Bw = [0; 1]: matched, with a structural zero in Bw."""
-
-    from __future__ import annotations
-
-    from dataclasses import dataclass
-    from typing import Any
-
-    import casadi as ca
-
-    from qfi_opt.symbolic import parameter
-
-    NAME = "zero_bw"
-    STATES = ("x1", "x2")
-    INPUTS = ("u1", "u2")
-    DISTURBANCES = ("w",)
-    WEIGHTS = {"Q": [[1.0, 0.0], [0.0, 1.0]], "R": [[1.0, 0.0], [0.0, 1.0]]}
-
-
-    @dataclass(frozen=True)
-    class Parameters:
-        v: float = parameter(1.0, "1", "parameter")
-
-
-    def f(x: Any, u: Any, w: Any, p: Parameters) -> Any:
-        return ca.vertcat(
-            x[1] + 0.3 * u[0] + (2.0 + p.v) * u[1], -x[0] - x[1] + 3.1 * u[0] + 0.7 * u[1] + w[0]
-        )
-    '''
-)
-
-
 def test_closed_loop_enclosure_contains_the_deployed_coupling(tmp_path: Path) -> None:
     # The block B Kw of the closed loop (15) on a piece (used by the piece's ellipsoid and the
     # time-varying certificate) was -Bw +- 1e-9 |Bw| elementwise: where Bw = 0 the deployed
     # B(v) Kw(v) = -B(v) pinv(B(v)) Bw(v) is ~1e-16, outside the enclosure.
     from qfi_opt.schedule import _closed_loop_enclosure
 
-    path = tmp_path / "zero_bw.py"
-    path.write_text(_ZERO_BW_MODEL)
-    model = load_model(path)
+    # B(v) invertible, Bw = [0; 1]: matched, with a structural zero in Bw
+    model = two_state_model(
+        tmp_path,
+        "zero_bw",
+        "x[1] + 0.3 * u[0] + (2.0 + p.v) * u[1]",
+        "-x[0] - x[1] + 3.1 * u[0] + 0.7 * u[1] + w[0]",
+        2,
+    )
     sched = schedule(model, "v", [1.0, 2.0], alpha=1.0)
     pi = _PlantIntervals.build(model, "v")
     pieces = _enclose(pi, sched, np.array([0]), np.array([1.0]), np.array([2.0]))  # type: ignore[arg-type]

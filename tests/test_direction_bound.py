@@ -91,16 +91,10 @@ def test_ellipsoid_tail_is_sound_and_used():
     b = 10.0
     Acl = np.array([[-1.0, b], [0.0, -2.0]])
     G, C = np.array([[0.0], [-1.0]]), np.array([[1.0, 0.0]])
-    Ae = Enclosure(Acl[None], np.zeros((1, 2, 2)))
-    ell = cm.ellipsoid_bounds(Ae, 1)
+    ell = cm.ellipsoid_bounds(Enclosure(Acl[None], np.zeros((1, 2, 2))), 1)
     assert np.isfinite(ell.gain[0]) and ell.gain[0] >= b / 2  # it bounds the worst case too
-    dec = cm.verify_decay(Ae, cm.decay_bounds(Ae).P)
-    T = float(np.log(1e4 * dec.M[0]) / abs(dec.beta[0]))
-    args = (Ae, C, G, float(dec.M[0]), float(dec.beta[0]), dec.P[0], T)
-    kw = {"steps": cm.L1_STEPS, "max_steps": db.CHUNK}
-    plain = db.step_enclosures(*args, **kw)
-    with_q = db.step_enclosures(*args, **kw, Q=ell.Q[0])
-    assert plain is not None and with_q is not None
+    plain = _steps(Acl, G, C, max_steps=db.CHUNK)
+    with_q = _steps(Acl, G, C, max_steps=db.CHUNK, Q=ell.Q[0])
     one = np.ones((1, 1))
     t = db.CHUNK * with_q.h
     true_tail = b * (math.exp(-t) - math.exp(-2.0 * t) / 2.0)  # int_t^inf b (e^-s - e^-2s) ds

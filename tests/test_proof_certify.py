@@ -21,6 +21,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 import scipy.linalg
+from _envelopes import cascade, quad
 from _exact import (
     add,
     cond_at_most,
@@ -1003,12 +1004,6 @@ def test_merge_replaces_only_the_given_entries_and_only_where_better():
 
 
 # --- Certificate.error_envelope / state_envelope / summary -------------------------------------
-def _quad(f, t: float) -> float:
-    import scipy.integrate
-
-    return float(scipy.integrate.quad(f, 0.0, t, epsabs=0.0, epsrel=1e-13, limit=200)[0])
-
-
 TIMES = (0.0, 0.05, 0.7, 3.0, 20.0)
 
 
@@ -1016,18 +1011,10 @@ def test_error_envelope_is_eq_8_by_quadrature():
     c = certify(DESIGNS["example 5.1"], alpha=0.7)
     M, b, e0 = c.M, c.beta, 0.3
     for t in TIMES:
-        conv = _quad(lambda s, t=t: c.alpha * M * math.exp(b * (t - s)), t)
+        conv = quad(lambda s, t=t: c.alpha * M * math.exp(b * (t - s)), t)
         want = M * math.exp(b * t) * e0 + conv
         assert c.error_envelope(np.array([t]), e0)[0] == pytest.approx(want, rel=1e-11), t
     assert c.error_envelope(np.array([1e4 / abs(b)]), e0)[0] <= c.error_bound
-
-
-def _cascade(c, t: float, x0n: float, e0n: float, beta0: float | None = None) -> float:
-    """state_bounds["cascade"] + M0 e^{b0 t} ||x0|| + M0 ||B Kw|| int e^{b0 (t-s)} M e^{b s} e0."""
-    cl = c.closed_loop
-    b0 = cl.beta if beta0 is None else beta0
-    conv = _quad(lambda s: math.exp(b0 * (t - s)) * c.M * math.exp(c.beta * s) * e0n, t)
-    return c.state_bounds["cascade"] + cl.M * math.exp(b0 * t) * x0n + cl.M * c.BKw_norm * conv
 
 
 def _ellipsoid(c, t: float, z0: np.ndarray) -> float:
@@ -1055,7 +1042,7 @@ def test_state_envelope_is_the_smaller_of_the_cascade_and_the_ellipsoid_envelope
     no_bound = dataclasses.replace(c, state_bounds={k: math.inf for k in c.state_bounds})
     for t in TIMES:
         ts = np.array([t])
-        cas, ell = _cascade(c, t, x0n, e0n), _ellipsoid(c, t, z0)
+        cas, ell = cascade(c, t, x0n, e0n), _ellipsoid(c, t, z0)
         for cert, want in (
             (c, min(cas, ell)),
             (only_cascade, cas),
@@ -1080,7 +1067,7 @@ def test_state_envelope_with_equal_or_nearly_equal_rates_bounds_the_convolution(
         b0 = c.beta * (1 + rel)
         cert = dataclasses.replace(c, closed_loop=dataclasses.replace(c.closed_loop, beta=b0))
         for t in TIMES[1:]:
-            want = _cascade(c, t, x0n, e0n, beta0=b0)
+            want = cascade(c, t, x0n, e0n, beta0=b0)
             got = float(cert.state_envelope(np.array([t]), x0, e0)[0])
             # t e^{max(b, b0) t} for the rates within 1e-9, the closed form beyond
             assert want * (1 - 1e-9) <= got <= want * (1 + 1e-8), (rel, t, got, want)

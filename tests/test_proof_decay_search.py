@@ -19,13 +19,11 @@ a false certificate, only a looser one. These tests pin its quality:
 from __future__ import annotations
 
 import importlib
-import itertools
-from fractions import Fraction
 
 import numpy as np
 import pytest
 import scipy.linalg
-from _exact import cond_at_most, decay_holds
+from _exact import box_vertices, cond_at_most, decay_holds
 
 from qfi_opt.errors import InfeasibleError, SolverError
 from qfi_opt.verify import Enclosure, exact
@@ -137,7 +135,6 @@ def test_search_finds_each_minimiser_to_the_golden_section_bracket():
     assert q.calls == grid.size + 2 + steps  # one new point per golden step
     width = 0.4 * cm._GOLD**steps
     assert np.abs(q.best - xstar).max() <= width
-    assert np.abs(q.best - xstar).max() < 1e-3
     # the bracket ends at lo_end / hi_end: a minimiser outside them is approached, not passed
     q = Quadratics([-0.5, 1.5])
     cm._search(q, grid, steps, 0.0, 0.999)
@@ -268,7 +265,9 @@ def test_refine_solves_at_theta0_and_one_step_either_side_inside_the_range():
     assert len(run.asked) == 3 and run.solves == 3
     for got, want in zip(run.asked, (mid, mid - h, mid + h), strict=True):
         np.testing.assert_allclose(got, want, rtol=1e-14)
-    assert np.all(run.theta == run.asked[0]) or np.isfinite(run.theta).all()
+    # each instance keeps the best of its three rates, which is one of those asked of it
+    for k in range(4):
+        assert any(run.theta[k] == asked[k] for asked in run.asked), k
 
 
 def test_lmi_search_is_golden_section_up_to_n_6_and_a_refinement_above():
@@ -372,12 +371,8 @@ def assert_proven_at_every_vertex(F: Enclosure, b) -> None:
     # the decay inequality is affine in F for fixed P and beta: every vertex of the box decides
     # it for the whole enclosure, in exact arithmetic
     for k in np.flatnonzero(b.verified):
-        where = list(zip(*np.nonzero(F.rad[k]), strict=True))
-        for signs in itertools.product((-1, 1), repeat=len(where)):
-            V = [[Fraction(float(x)) for x in row] for row in F.mid[k]]
-            for (i, j), sg in zip(where, signs, strict=True):
-                V[i][j] += sg * Fraction(float(F.rad[k, i, j]))
-            assert decay_holds(V, b.P[k], float(b.beta[k])), (k, signs)
+        for V in box_vertices(Enclosure(F.mid[k], F.rad[k])):
+            assert decay_holds(V, b.P[k], float(b.beta[k])), (k, V)
         assert cond_at_most(b.P[k], float(b.M[k]))
 
 

@@ -167,7 +167,7 @@ def test_inflate_covers_k_roundings_and_its_own_two(k):
         assert got <= Fraction(float(x)) * (1 + 2 * (k + 3) * u) + Fraction(TINY) * 2
 
 
-def test_radius_covers_the_rounding_of_the_products(diag2):
+def test_radius_covers_the_rounding_of_the_products():
     # _radius raises rad by gamma(p) |mid| (and rounds up): with it, ||X' y|| of the worst
     # member is bounded even where y' mid cancels (its float value's relative error is then
     # large); without it, the float product is below the exact value for some of these
@@ -266,16 +266,19 @@ def _hand_steps(tail: db.Tail) -> tuple[db.Steps, dict[str, np.ndarray]]:
     return st, {**raw, **{"r" + k: rads[k] for k in "SEH"}}
 
 
-def _upper_formula(st: db.Steps, raw: dict[str, np.ndarray], y: np.ndarray, tail) -> mpmath.mpf:
+def _upper_formula(st: db.Steps, raw: dict[str, np.ndarray], y: np.ndarray) -> tuple:
     """The docstring of :func:`upper`: per step min(h ||H_k' y||, h/2 (||S_k' y|| + ||E_k' y||)
-    + rem_k ||y||) + err_k ||y||, plus lumped ||y|| and the tail (the worst members)."""
+    + rem_k ||y||) + err_k ||y||, plus lumped ||y|| and the plain tail op ||y|| (the worst
+    members); and per step whether the hull branch h ||H_k' y|| decides the min."""
     h, ny = mpf(st.h), _norm(y)
-    total = mpf(st.lumped) * ny + tail
+    total = (mpf(st.lumped) + mpf(st.tail.op)) * ny
+    hull_decides = []
     for k in range(len(st.rem)):
         n = {x: _worst_norm(raw[x][k], raw["r" + x][k], y) for x in "SEH"}
         trap = h / 2 * (n["S"] + n["E"]) + mpf(st.rem[k]) * ny
+        hull_decides.append(bool(h * n["H"] < trap))
         total += min(h * n["H"], trap) + mpf(st.err[k]) * ny
-    return total
+    return total, hull_decides
 
 
 @pytest.mark.parametrize("K", [4, 1])
@@ -293,21 +296,19 @@ def test_upper_against_its_formula(K):
     branches = set()
     with mpmath.workprec(300):
         for b, y in enumerate(Y):
-            want = _upper_formula(st, raw, y, mpf(st.tail.op) * _norm(y))
+            want, hull_decides = _upper_formula(st, raw, y)
             assert mpf(float(got[b])) >= want
             assert mpf(float(got[b])) <= want * (1 + mpf(ROUND_RTOL))
-            for k in range(K if b < 30 else 0):
-                n = {x: _worst_norm(raw[x][k], raw["r" + x][k], y) for x in "SEH"}
-                trap = mpf(st.h) / 2 * (n["S"] + n["E"]) + mpf(st.rem[k]) * _norm(y)
-                branches.add((k, bool(mpf(st.h) * n["H"] < trap)))
-    if K == 4:
-        assert {(0, True), (1, True), (2, False), (3, False)} <= branches  # both decide
+            if b < 30:
+                branches |= set(enumerate(hull_decides))
+    both = {(0, True), (1, True), (2, False), (3, False)} if K == 4 else {(0, True)}
+    assert both <= branches  # which branch of the min decides, per step
     # non-finite terms: inf, not nan
     # (an inf rem alone is not: the hull branch of the min is a bound too)
-    bad = dataclasses.replace(st, err=np.array([np.inf, 0.05, 0.4, 0.9]))
-    assert np.isposinf(db.upper(bad, Y[:3])).all()
-    bad = dataclasses.replace(st, rem=np.array([np.inf, 0.1, 0.7, 1.1]))
-    assert np.isfinite(db.upper(bad, Y[:3])).all()
+    err, rem = st.err.copy(), st.rem.copy()
+    err[0] = rem[0] = np.inf
+    assert np.isposinf(db.upper(dataclasses.replace(st, err=err), Y[:3])).all()
+    assert np.isfinite(db.upper(dataclasses.replace(st, rem=rem), Y[:3])).all()
 
 
 def test_upper_in_blocks_is_the_same(monkeypatch):
@@ -687,7 +688,7 @@ def test_sup_is_sound_at_any_stop():
         r = db.direction_sup(st, tol=tol, max_splits=max_splits)
         assert Fraction(r.upper) ** 2 >= Fraction(21, 16)
         assert not r.converged
-        assert r.splits <= max_splits + db.BATCH - 1 or max_splits == 0
+        assert r.splits <= max_splits + db.BATCH - 1
         if max_splits == 0:
             assert r.splits == 0
     full = db.direction_sup(st)
@@ -804,12 +805,8 @@ def test_sup_stops_soundly_when_the_boxes_are_points(monkeypatch, diag2):
 @pytest.mark.parametrize("T", [-1.0, 0.0])
 def test_step_enclosures_refuse_a_horizon_that_is_not_positive(T):
     # h = T / steps <= 0 must not run: negative steps make the sums negative and exp(A h)
-    # grow (step_enclosures is public; l1_direction_gains passes T > 0); T = 0 may instead
-    # give the tail from t = 0, itself a bound
+    # grow (step_enclosures is public; l1_direction_gains passes T > 0); no steps: None
     A = exact(np.array([[[-1.0]]]))
     one = np.ones((1, 1))
     st = db.step_enclosures(A, one, one, 1.0, -1.0, np.ones((1, 1)), T, steps=100, max_steps=400)
-    if T < 0:
-        assert st is None
-    elif st is not None:
-        assert Fraction(float(db.upper(st, one)[0])) >= 1
+    assert st is None

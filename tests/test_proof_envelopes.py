@@ -21,7 +21,7 @@ import math
 import mpmath
 import numpy as np
 import pytest
-import scipy.integrate
+from _envelopes import cascade, quad
 
 import qfi_opt
 from qfi_opt import certify, design
@@ -39,10 +39,6 @@ EPS = float(np.finfo(np.float64).eps)
 @functools.cache
 def _certificate(model: str) -> qfi_opt.Certificate:
     return certify(design(qfi_opt.load_model(model).linearize()), alpha=0.7)
-
-
-def _quad(f, t: float) -> float:
-    return float(scipy.integrate.quad(f, 0.0, t, epsabs=0.0, epsrel=1e-13, limit=200)[0])
 
 
 def _with(c: qfi_opt.Certificate, **figures: float) -> qfi_opt.Certificate:
@@ -67,7 +63,7 @@ def test_error_envelope_is_eq_8_for_figures_away_from_one(M, beta, alpha, e0):
     for tau in (0.0, 0.02, 0.3, 1.0, 4.0, 30.0):
         t = tau / abs(beta)
         # eq. (8): ||e(t)|| <= M e^{beta t} e0 + int_0^t M e^{beta (t - s)} alpha ds
-        conv = _quad(lambda s, t=t: M * math.exp(beta * (t - s)) * alpha, t)
+        conv = quad(lambda s, t=t: M * math.exp(beta * (t - s)) * alpha, t)
         want = M * math.exp(beta * t) * e0 + conv
         got = float(c.error_envelope(np.array([t]), e0)[0])
         assert got == pytest.approx(want, rel=QUAD_RTOL, abs=1e-300), (tau, got, want)
@@ -77,13 +73,6 @@ def test_error_envelope_is_eq_8_for_figures_away_from_one(M, beta, alpha, e0):
 
 
 # --- state_envelope: the cascade -----------------------------------------------------------------
-def _cascade_by_quadrature(c: qfi_opt.Certificate, t: float, x0n: float, e0n: float) -> float:
-    """state_bounds["cascade"] + M0 e^{b0 t} ||x0|| + M0 ||B Kw|| int e^{b0 (t-s)} M e^{b s} ||e0||."""
-    cl = c.closed_loop
-    conv = _quad(lambda s: math.exp(cl.beta * (t - s)) * c.M * math.exp(c.beta * s) * e0n, t)
-    return c.state_bounds["cascade"] + cl.M * math.exp(cl.beta * t) * x0n + cl.M * c.BKw_norm * conv
-
-
 CASCADES = {
     # the certified 4WS itself: ||B Kw|| = 1.80 (M, M0 = 1 to rounding)
     "4ws": {},
@@ -101,7 +90,7 @@ def test_state_envelope_cascade_is_the_convolution_for_figures_away_from_one(nam
     slow = 1.0 / min(abs(c.beta), abs(c.closed_loop.beta))
     for tau in (0.0, 0.05, 0.4, 1.5, 6.0):
         t = tau * slow
-        want = _cascade_by_quadrature(c, t, 4.0, 1.5)
+        want = cascade(c, t, 4.0, 1.5)
         got = float(c.state_envelope(np.array([t]), x0, e0)[0])
         assert got == pytest.approx(want, rel=QUAD_RTOL), (tau, got, want)
 

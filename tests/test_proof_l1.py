@@ -22,6 +22,7 @@ from qfi_opt.l1_bound import spectral_norm_upper
 from qfi_opt.verify import Enclosure, exact
 
 cm = importlib.import_module("qfi_opt.certify")
+l1 = importlib.import_module("qfi_opt.l1_bound")
 
 QUAD_RTOL = 1e-3
 #: The upper Riemann sum is above the integral by about the step's relative size.
@@ -177,7 +178,6 @@ def test_tail_bound_is_tight_for_a_normal_matrix(eps):
     # A = -I, P = I, M = 1, beta = -1: exp(A t) = Phi + e with Phi = (e^-t - eps) I and e = eps I
     # (||e||_P = eps); the tail int_t^inf ||exp(A s)|| ds is e^-t exactly, and both of _tail's
     # bounds are ||Phi|| + eps = e^-t: each term is needed, and the bound is no looser
-    l1 = importlib.import_module("qfi_opt.l1_bound")
     n, t = 3, 2.0
     tail = math.exp(-t)
     st = l1._State(((tail - eps) * np.eye(n))[None], np.array([eps]), np.zeros(1))
@@ -241,7 +241,6 @@ def test_step_terms_cover_their_specification():
     # dropped or divided by): err_k >= h ||C|| M eps_k ||hull|| ||G|| (the error e_k of Phi_k,
     # which end-to-end tests cannot see: eps_k is a rounding-level radius) and
     # rem_k >= ||C Phi_k|| ||G|| a^2 h^3 e^{a h} / 6 with a = ||A||_2
-    l1 = importlib.import_module("qfi_opt.l1_bound")
     A = np.array([[-1.0, 2.0], [0.0, -3.0]])
     C, G = 4.0 * np.eye(2), np.array([[2.0, 0.0], [1.0, 2.0]])
     phi = np.stack([np.eye(2), np.array([[0.5, 0.25], [0.0, 0.75]])])[None]  # (1, 2 steps, 2, 2)
@@ -268,7 +267,6 @@ def test_l1_bound_is_sound_for_any_horizon(T):
     # contraction e^{beta h} < 1 fails); T = 0 and a short T leave the tail from t = 0 (or the
     # first chunk), which is a bound. With T = 1e-3 the steps are so short (h ~ 7e-7) that
     # the bound is within ~1.5e-12 of 1: the final (1 + 1e-12) on sum + tail is then needed
-    l1 = importlib.import_module("qfi_opt.l1_bound")
     one = np.ones((1, 1))
     got = l1.l1_lyapunov(
         exact(np.array([[[-1.0]]])),
@@ -294,7 +292,6 @@ def test_recursion_covers_its_specification(r):
     # rho_k alone (eps_k is a rounding-level radius in every real case, so no end-to-end test
     # sees it); and the enclosures of C Phi_k, C Phi_k G, C Phi_k (I + h A) G and
     # C Phi_k hull G contain those products
-    l1 = importlib.import_module("qfi_opt.l1_bound")
     A = np.array([[-1.0, 2.0], [0.0, -3.0]])
     C, G = np.array([[4.0, 1.0]]), np.array([[2.0, 0.0], [1.0, 2.0]])
     h, beta, M = 0.25, -1.0, 2.5

@@ -247,6 +247,10 @@ def test_a_box_holding_a_singular_matrix_is_never_proven_nonsingular(r):
     # ||C W - I|| = r exactly (the Neumann test's threshold is 1, whatever the overestimate)
     W = _box(np.eye(2), np.diag([0.0, r]))
     assert bool(mm._nonsingular(W)) is False
+
+
+def test_a_box_just_inside_the_threshold_is_proven_nonsingular():
+    # r = 0.999: every W in the box has its diagonal in [0.001, 1.999], ||C W - I|| = 0.999 < 1
     assert bool(mm._nonsingular(_box(np.eye(2), np.diag([0.0, 0.999])))) is True
 
 
